@@ -522,6 +522,39 @@ class TaskVecEnv(gym.vector.VectorEnv):
         info = {"task": np.array(self.task_ids), "final_obs": final_obs}
         return obs, rew.astype(np.float64), term, trunc, info
 
+    # Exact snapshots (for resumable data collection): simulator state incl. MuJoCo's warm start,
+    # every env's RNG and step counter. `set_state(get_state())` continues bit-identically.
+    def get_state(self) -> dict:
+        if self.envs is None:
+            sims = self._state.copy()
+            rngs = [r.bit_generator.state for r in self._rngs]
+        else:
+            spec = mujoco.mjtState.mjSTATE_INTEGRATION
+            sims = []
+            for env in self.envs:
+                buf = np.empty(mujoco.mj_stateSize(env.model, spec))
+                mujoco.mj_getState(env.model, env.data, buf, spec)
+                sims.append(buf)
+            rngs = [env.np_random.bit_generator.state for env in self.envs]
+        return {"task_ids": list(self.task_ids), "t": self.t.copy(), "sim": sims, "rng": rngs}
+
+    def set_state(self, state: dict):
+        if list(state["task_ids"]) != self.task_ids:
+            raise ValueError(f"state is for tasks {state['task_ids']}, this env runs "
+                             f"{self.task_ids}")
+        self.t = np.array(state["t"], dtype=np.int64)
+        self._seed = None
+        if self.envs is None:
+            self._state = np.array(state["sim"], dtype=np.float64)
+            for r, s in zip(self._rngs, state["rng"]):
+                r.bit_generator.state = s
+            return
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        for env, sim, s in zip(self.envs, state["sim"], state["rng"]):
+            mujoco.mj_setState(env.model, env.data, np.asarray(sim), spec)
+            mujoco.mj_forward(env.model, env.data)
+            env.np_random.bit_generator.state = s
+
     def close_extras(self, **kwargs):
         for env in self.envs or []:
             env.close()

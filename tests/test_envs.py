@@ -376,3 +376,22 @@ def test_cli_json_hopper():
 def test_cli_table():
     p = _cli("--env", "point_robot")
     assert p.returncode == 0 and "obs_dim=2" in p.stdout and p.stdout.count("\n") == 21
+
+
+@pytest.mark.parametrize("family", ["point_robot", "hopper_params"])
+def test_vec_state_snapshot_continues_identically(family):
+    fam = envs.get_family(family)
+    acts = np.random.default_rng(0).uniform(-1, 1, (60, 3, fam.act_dim))
+    a = envs.TaskVecEnv(family, [0, 4, 9], seed=5)
+    a.reset()
+    for x in acts[:25]:
+        a.step(x)
+    snap = a.get_state()
+    rest_a = [a.step(x)[:4] for x in acts[25:]]
+    b = envs.TaskVecEnv(family, [0, 4, 9], seed=123)  # different seed: all of it is restored
+    b.reset()
+    b.set_state(snap)
+    rest_b = [b.step(x)[:4] for x in acts[25:]]
+    for u, v in zip(rest_a, rest_b):
+        for p, q in zip(u, v):
+            np.testing.assert_array_equal(p, q)
