@@ -1,0 +1,817 @@
+"""Offline datasets for GENTLE: one SAC expert per task, then rollouts (paper Sec. 5.1).
+
+"For offline dataset generation, we train a SAC agent to expert level on each task and then
+collect trajectories as the offline datasets." The paper's main text says no more; the rest
+follows the official pipeline (LAMDA-RL/GENTLE @ ba064e9):
+  * `policy_train.py` + `rlkit/torch/sac/pytorch_sac/` (Yarats & Kostrikov's SAC): one expert per
+    task for all 20 (cheetah_dir: 2) tasks, 2x1024 MLPs, batch 1024, lr 1e-4, 1M steps.
+  * `policy_eval.py`: the final checkpoint rolls out **stochastic** actions, 100 trajectories per
+    task (point_robot, cheetah_dir) or 50 (others). Table 4's `medium` / `mixed` data come from
+    earlier checkpoints (see `make_datasets`).
+
+What is different here (README, "Paper <-> code"): all tasks train in ONE process as one batched
+SAC: every weight is [tasks, in, out] (`BatchedMLP`, batched matmuls), the envs step in lock-step
+(`envs.TaskVecEnv`) and one optimiser step updates every task. Each task's loss is averaged over
+its own batch and the task losses are summed, so every task follows exactly its own SAC gradient.
+
+Dataset format (one owner: `save_dataset` / `load_dataset`). `<data_dir>/<family>/<kind>.npz`,
+kind in {expert, medium, mixed}, all tasks (train and test) in one file, rows grouped by task then
+episode, in time order:
+    obs        float32 [N, obs_dim]   raw observations (not normalised)
+    act        float32 [N, act_dim]   policy-space actions in [-1, 1]
+    rew        float32 [N]            raw env rewards
+    next_obs   float32 [N, obs_dim]
+    terminated bool    [N]            a real terminal state (fall); never a time limit
+    truncated  bool    [N]            the episode hit the family's time limit here
+    task       int64   [N]            task id (envs.py numbering)
+    episode    int64   [N]            episode index within its task
+and a JSON sidecar `<kind>.json`: family, kind, dims, task parameters, split, seeds, the SAC
+config, which checkpoint(s) produced each task's data and every checkpoint's evaluation returns.
+
+Run: `python collect.py --env point_robot` (CPU preset, < 10 min here) or
+     `python collect.py --env cheetah_vel --preset paper --device cuda` (official settings).
+     `python collect.py --bench` prints batched-vs-sequential SAC update rates.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+from tqdm import tqdm
+
+import envs
+
+DATA_KINDS = ("expert", "medium", "mixed")
+FORMAT_VERSION = 1
+
+
+# ---------------------------------------------------------------------------------------------
+# Config
+# ---------------------------------------------------------------------------------------------
+@dataclass
+class SACConfig:
+    """Defaults = the official expert settings (pytorch_sac config/agent/sac.yaml, train.yaml)."""
+    hidden: int = 1024              # MLP width (actor and each critic)
+    layers: int = 2                 # hidden layers
+    batch: int = 1024               # transitions per task per update
+    lr: float = 1e-4                # Adam lr for actor, critics and temperature
+    steps: int = 1_000_000          # env steps per task (one update per step after seed steps)
+    seed_steps: int = 5000          # uniform-random actions before learning starts
+    capacity: int = 1_000_000       # replay capacity per task
+    discount: float = 0.99
+    tau: float = 0.005              # critic target soft update
+    target_every: int = 2           # critic target update period (updates)
+    actor_every: int = 1            # actor / temperature update period (updates)
+    init_alpha: float = 0.1         # initial temperature
+    target_entropy: float = 1.0     # target entropy = -target_entropy * act_dim (official: 1)
+    log_std_min: float = -5.0
+    log_std_max: float = 2.0
+    eval_every: int = 10_000        # env steps between evaluations (and actor snapshots)
+    eval_episodes: int = 1          # deterministic episodes per task per evaluation
+
+
+# CPU presets: smaller nets and budgets that fit this 2-core machine. Every field not listed
+# keeps the official value. Measured outcomes are in the README.
+CPU_PRESETS: dict[str, dict] = {
+    "point_robot": dict(hidden=64, batch=256, lr=1e-3, target_entropy=3.0, steps=12_000,
+                        seed_steps=1000,
+                        capacity=12_000, eval_every=1000, eval_episodes=10),
+    **{name: dict(hidden=256, batch=256, lr=3e-4, steps=steps, seed_steps=5000,
+                  capacity=steps, eval_every=10_000, eval_episodes=1)
+       for name, steps in (("cheetah_vel", 200_000), ("cheetah_dir", 200_000),
+                           ("ant_dir", 300_000), ("hopper_params", 300_000),
+                           ("walker_params", 300_000))},
+}
+
+
+def sac_preset(family: str, preset: str) -> SACConfig:
+    if preset == "paper":
+        return SACConfig()
+    if preset == "cpu":
+        return SACConfig(**CPU_PRESETS[family])
+    raise ValueError(f"unknown preset {preset!r}; choose 'cpu' or 'paper'")
+
+
+@dataclass
+class CollectConfig:
+    env: str = "point_robot"        # task family (envs.py)
+    preset: str = "cpu"             # 'cpu' (sized for 2 cores) or 'paper' (official SAC settings)
+    seed: int = 0                   # training seed; env k uses seed + k, evaluation seed + 100
+    device: str = "cpu"             # 'cpu' or 'cuda'
+    data_dir: str = "data"          # datasets go to <data_dir>/<env>/
+    kinds: str = "expert,medium,mixed"  # datasets to write
+    steps: int = 0                  # override the preset's env steps per task (0: preset)
+    sac: str = ""                   # more SACConfig overrides, e.g. "hidden=128,lr=1e-3"
+    n_trajectories: int = 0         # episodes per task per dataset (0: official 100 or 50)
+    checkpoint_every: int = 0       # env steps between resumable checkpoints (0: eval_every)
+    threads: int = 0                # torch CPU threads (0: torch default)
+    bench: bool = False             # print batched vs sequential SAC update rates and exit
+
+
+# ---------------------------------------------------------------------------------------------
+# Small shared plumbing (imported by gentle.py and baselines.py)
+# ---------------------------------------------------------------------------------------------
+def set_seed(seed: int):
+    """Seed python, numpy and torch (and CUDA when present)."""
+    import random
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def atomic_write(path: Path, write):
+    """Call write(tmp_path) then rename onto `path`: readers never see a half-written file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def save_json(path: Path, obj):
+    atomic_write(path, lambda p: p.write_text(json.dumps(obj, indent=1)))
+
+
+def torch_save(path: Path, obj):
+    atomic_write(path, lambda p: torch.save(obj, p))
+
+
+def parse_config(cls, argv=None, description: str = "", checks=None):
+    """argparse built from a config dataclass: one typed `--field-name` per field, with the
+    field's default. `checks(cfg)` may raise ValueError; the message is printed, exit code 2."""
+    p = argparse.ArgumentParser(description=description,
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    for f in dataclasses.fields(cls):
+        flag = "--" + f.name.replace("_", "-")
+        if f.type in ("bool", bool):
+            p.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default)
+        else:
+            typ = {"int": int, "float": float, "str": str}.get(f.type, f.type)
+            p.add_argument(flag, type=typ, default=f.default, metavar=f.name.upper())
+    cfg = cls(**vars(p.parse_args(argv)))
+    if checks is not None:
+        try:
+            checks(cfg)
+        except ValueError as e:
+            p.error(str(e))
+    return cfg
+
+
+# ---------------------------------------------------------------------------------------------
+# Batched networks: n independent MLPs evaluated with batched matmuls
+# ---------------------------------------------------------------------------------------------
+class BatchedLinear(nn.Module):
+    """n independent linear layers. x [n, B, d_in] -> [n, B, d_out]."""
+
+    def __init__(self, n: int, d_in: int, d_out: int):
+        super().__init__()
+        self.weight = nn.Parameter(torch.empty(n, d_in, d_out))
+        self.bias = nn.Parameter(torch.zeros(n, 1, d_out))
+        for w in self.weight.data:  # pytorch_sac: orthogonal weights, zero bias
+            nn.init.orthogonal_(w.T)
+
+    def forward(self, x):
+        if self.weight.shape[-1] == 1:  # a critic head: bmm with one output column is slow on
+            # CPU (a skinny GEMM and outer-product backward); a multiply-and-sum is much faster
+            return (x * self.weight.transpose(1, 2)).sum(-1, keepdim=True) + self.bias
+        return torch.baddbmm(self.bias, x, self.weight)
+
+
+class BatchedMLP(nn.Module):
+    """n MLPs d_in -> [hidden] * layers -> d_out with ReLU (or `act`)."""
+
+    def __init__(self, n, d_in, hidden, d_out, layers, act=nn.ReLU):
+        super().__init__()
+        dims = [d_in] + [hidden] * layers
+        mods = []
+        for a, b in zip(dims[:-1], dims[1:]):
+            mods += [BatchedLinear(n, a, b), act()]
+        mods.append(BatchedLinear(n, dims[-1], d_out))
+        self.net = nn.Sequential(*mods)
+
+    def forward(self, x):
+        return self.net(x)
+
+
+class Actor(nn.Module):
+    """Tanh-Gaussian policy per task. obs [n, B, obs] -> (mu, std) each [n, B, act]."""
+
+    def __init__(self, n, obs_dim, act_dim, cfg: SACConfig):
+        super().__init__()
+        self.net = BatchedMLP(n, obs_dim, cfg.hidden, 2 * act_dim, cfg.layers)
+        self.log_std_min, self.log_std_max = cfg.log_std_min, cfg.log_std_max
+
+    def forward(self, obs):
+        mu, log_std = self.net(obs).chunk(2, dim=-1)
+        # pytorch_sac: squash log_std into [min, max] with tanh
+        log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (
+            torch.tanh(log_std) + 1)
+        return mu, log_std.exp()
+
+
+def tanh_gaussian_sample(mu, std):
+    """Reparameterised a = tanh(u), u ~ N(mu, std). Returns (a, log pi(a)) with log-prob
+    summed over action dims; log|d tanh/du| = 2 (log 2 - u - softplus(-2u)) (stable form)."""
+    u = mu + std * torch.randn_like(mu)
+    log_prob = (-0.5 * ((u - mu) / std) ** 2 - std.log() - 0.5 * math.log(2 * math.pi)
+                - 2 * (math.log(2) - u - F.softplus(-2 * u))).sum(-1)
+    return torch.tanh(u), log_prob
+
+
+class DoubleQ(nn.Module):
+    """Twin critics for n tasks as one batched MLP over 2n members. -> (q1, q2) each [n, B]."""
+
+    def __init__(self, n, obs_dim, act_dim, cfg: SACConfig):
+        super().__init__()
+        self.n = n
+        self.net = BatchedMLP(2 * n, obs_dim + act_dim, cfg.hidden, 1, cfg.layers)
+
+    def forward(self, obs, act):
+        x = torch.cat([obs, act], dim=-1).repeat(2, 1, 1)  # [2n, B, obs+act]
+        q = self.net(x).view(2, self.n, -1)
+        return q[0], q[1]
+
+
+# ---------------------------------------------------------------------------------------------
+# SAC (one expert per task, all tasks batched)
+# ---------------------------------------------------------------------------------------------
+def soft_update(target: nn.Module, source: nn.Module, tau: float):
+    with torch.no_grad():
+        for t, s in zip(target.parameters(), source.parameters()):
+            t.lerp_(s, tau)
+
+
+class SAC:
+    def __init__(self, n, obs_dim, act_dim, cfg: SACConfig, device="cpu"):
+        self.n, self.cfg, self.device = n, cfg, torch.device(device)
+        self.actor = Actor(n, obs_dim, act_dim, cfg).to(self.device)
+        self.critic = DoubleQ(n, obs_dim, act_dim, cfg).to(self.device)
+        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+        self.log_alpha = torch.full((n,), math.log(cfg.init_alpha), device=self.device,
+                                    requires_grad=True)
+        self.target_entropy = -cfg.target_entropy * act_dim
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr)
+        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.lr)
+        self.updates = 0
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, sample: bool) -> np.ndarray:
+        """obs [n, obs_dim] (one row per task) -> actions [n, act_dim] in [-1, 1]."""
+        o = torch.as_tensor(obs, dtype=torch.float32, device=self.device).unsqueeze(1)
+        mu, std = self.actor(o)
+        a = tanh_gaussian_sample(mu, std)[0] if sample else torch.tanh(mu)
+        return a.squeeze(1).cpu().numpy()
+
+    def update(self, obs, act, rew, next_obs, not_done) -> dict:
+        """One SAC step for every task. Inputs [n, B, dim]; rew, not_done [n, B]."""
+        cfg = self.cfg
+        alpha = self.log_alpha.exp().detach()[:, None]  # [n, 1]
+        with torch.no_grad():
+            a2, logp2 = tanh_gaussian_sample(*self.actor(next_obs))
+            tq1, tq2 = self.critic_target(next_obs, a2)
+            y = rew + not_done * cfg.discount * (torch.min(tq1, tq2) - alpha * logp2)
+        q1, q2 = self.critic(obs, act)
+        # mean over each task's batch, sum over tasks: every task gets its own SAC gradient
+        critic_loss = ((q1 - y) ** 2 + (q2 - y) ** 2).mean(1).sum()
+        self.critic_opt.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        self.critic_opt.step()
+        info = {"critic_loss": critic_loss.item() / self.n}
+        if self.updates % cfg.actor_every == 0:
+            a, logp = tanh_gaussian_sample(*self.actor(obs))
+            q = torch.min(*self.critic(obs, a))
+            actor_loss = (alpha * logp - q).mean(1).sum()
+            self.actor_opt.zero_grad(set_to_none=True)
+            actor_loss.backward(inputs=list(self.actor.parameters()))
+            self.actor_opt.step()
+            alpha_loss = (self.log_alpha.exp()[:, None]
+                          * (-logp.detach() - self.target_entropy)).mean(1).sum()
+            self.alpha_opt.zero_grad(set_to_none=True)
+            alpha_loss.backward()
+            self.alpha_opt.step()
+            info["actor_loss"] = actor_loss.item() / self.n
+        if self.updates % cfg.target_every == 0:
+            soft_update(self.critic_target, self.critic, cfg.tau)
+        self.updates += 1
+        return info
+
+    def state_dict(self) -> dict:
+        return {"actor": self.actor.state_dict(), "critic": self.critic.state_dict(),
+                "critic_target": self.critic_target.state_dict(),
+                "log_alpha": self.log_alpha.detach().clone(),
+                "actor_opt": self.actor_opt.state_dict(),
+                "critic_opt": self.critic_opt.state_dict(),
+                "alpha_opt": self.alpha_opt.state_dict(), "updates": self.updates}
+
+    def load_state_dict(self, sd: dict):
+        self.actor.load_state_dict(sd["actor"])
+        self.critic.load_state_dict(sd["critic"])
+        self.critic_target.load_state_dict(sd["critic_target"])
+        with torch.no_grad():
+            self.log_alpha.copy_(sd["log_alpha"])
+        self.actor_opt.load_state_dict(sd["actor_opt"])
+        self.critic_opt.load_state_dict(sd["critic_opt"])
+        self.alpha_opt.load_state_dict(sd["alpha_opt"])
+        self.updates = sd["updates"]
+
+
+class Replay:
+    """Per-task FIFO replay, one tensor [n, capacity, dim] per field; all tasks fill in step."""
+
+    def __init__(self, n, capacity, obs_dim, act_dim, device="cpu"):
+        z = lambda *s: torch.zeros(n, capacity, *s, device=device)  # noqa: E731
+        self.data = {"obs": z(obs_dim), "act": z(act_dim), "rew": z(), "next_obs": z(obs_dim),
+                     "not_done": z()}
+        self.n, self.capacity, self.size, self.ptr, self.device = n, capacity, 0, 0, device
+
+    def add(self, **rows):
+        for k, v in rows.items():
+            self.data[k][:, self.ptr] = torch.as_tensor(v, dtype=torch.float32,
+                                                        device=self.device)
+        self.ptr = (self.ptr + 1) % self.capacity
+        self.size = min(self.size + 1, self.capacity)
+
+    def sample(self, batch: int) -> dict:
+        idx = torch.randint(0, self.size, (self.n, batch), device=self.device)
+        rows = torch.arange(self.n, device=self.device)[:, None]
+        return {k: v[rows, idx] for k, v in self.data.items()}  # each [n, batch, ...]
+
+    def state_dict(self) -> dict:
+        return {"size": self.size, "ptr": self.ptr,
+                "data": {k: v[:, :self.size].cpu() for k, v in self.data.items()}}
+
+    def load_state_dict(self, sd: dict):
+        self.size, self.ptr = sd["size"], sd["ptr"]
+        for k, v in sd["data"].items():
+            self.data[k][:, :self.size] = v.to(self.device)
+
+
+# ---------------------------------------------------------------------------------------------
+# Rollouts in lock-step (evaluation and dataset collection)
+# ---------------------------------------------------------------------------------------------
+def rollout(family: str, task_ids, policy, n_episodes: int, seed: int, record: bool = False):
+    """Run `policy(obs [n, obs_dim]) -> actions [n, act_dim]` on one env per task until every
+    task has `n_episodes` finished episodes. Returns (returns [n, n_episodes], transitions),
+    transitions being per-task dicts of arrays in dataset format (only when `record`)."""
+    venv = envs.TaskVecEnv(family, task_ids, seed=seed)
+    obs, _ = venv.reset()
+    n = venv.num_envs
+    done_eps = np.zeros(n, dtype=np.int64)
+    ep_ret = np.zeros(n)
+    returns = np.zeros((n, n_episodes))
+    buf = [[] for _ in range(n)]
+    while done_eps.min() < n_episodes:
+        act = policy(obs)
+        next_obs, rew, term, trunc, info = venv.step(act)
+        active = done_eps < n_episodes  # tasks already done keep stepping but are not recorded
+        ep_ret += rew
+        if record:
+            for k in np.flatnonzero(active):
+                buf[k].append((obs[k], act[k], rew[k], info["final_obs"][k], term[k], trunc[k],
+                               done_eps[k]))
+        for k in np.flatnonzero((term | trunc) & active):
+            returns[k, done_eps[k]] = ep_ret[k]
+        ep_ret[term | trunc] = 0.0
+        done_eps += ((term | trunc) & active)
+        obs = next_obs
+    if not record:
+        return returns, None
+    trans = []
+    for k, rows in enumerate(buf):
+        cols = list(zip(*rows))
+        trans.append({"obs": np.array(cols[0], np.float32), "act": np.array(cols[1], np.float32),
+                      "rew": np.array(cols[2], np.float32),
+                      "next_obs": np.array(cols[3], np.float32),
+                      "terminated": np.array(cols[4], bool), "truncated": np.array(cols[5], bool),
+                      "task": np.full(len(rows), venv.task_ids[k], np.int64),
+                      "episode": np.array(cols[6], np.int64)})
+    return returns, trans
+
+
+def random_policy(act_dim, seed):
+    rng = np.random.default_rng(seed)
+    return lambda obs: rng.uniform(-1.0, 1.0, (len(obs), act_dim))
+
+
+# ---------------------------------------------------------------------------------------------
+# Dataset format: save / load (the one loader gentle.py and baselines.py use)
+# ---------------------------------------------------------------------------------------------
+FIELDS = {"obs": np.float32, "act": np.float32, "rew": np.float32, "next_obs": np.float32,
+          "terminated": np.bool_, "truncated": np.bool_, "task": np.int64, "episode": np.int64}
+
+
+class DatasetError(ValueError):
+    pass
+
+
+@dataclass
+class Dataset:
+    family: str
+    kind: str
+    arrays: dict            # FIELDS -> np.ndarray, rows grouped by task
+    meta: dict              # the JSON sidecar
+
+    def __len__(self):
+        return len(self.arrays["rew"])
+
+    def task(self, task_id: int) -> dict:
+        """All transitions of one task, in time order."""
+        m = self.arrays["task"] == task_id
+        return {k: v[m] for k, v in self.arrays.items()}
+
+
+def dataset_paths(data_dir, family: str, kind: str) -> tuple[Path, Path]:
+    d = Path(data_dir) / family
+    return d / f"{kind}.npz", d / f"{kind}.json"
+
+
+def save_dataset(data_dir, family: str, kind: str, arrays: dict, meta: dict):
+    npz, side = dataset_paths(data_dir, family, kind)
+    arrays = {k: np.asarray(arrays[k], dtype=t) for k, t in FIELDS.items()}
+    _check_arrays(arrays, envs.get_family(family), npz)
+    atomic_write(npz, lambda p: np.savez(open(p, "wb"), **arrays))
+    save_json(side, {"format": FORMAT_VERSION, "family": family, "kind": kind,
+                     "n_transitions": int(len(arrays["rew"])), **meta})
+
+
+def _check_arrays(a: dict, fam: envs.Family, path):
+    n = len(a["rew"])
+    want = {"obs": (n, fam.obs_dim), "act": (n, fam.act_dim), "rew": (n,),
+            "next_obs": (n, fam.obs_dim), "terminated": (n,), "truncated": (n,), "task": (n,),
+            "episode": (n,)}
+    for k, shape in want.items():
+        if a[k].shape != shape:
+            raise DatasetError(f"{path}: '{k}' has shape {a[k].shape}, expected {shape} "
+                               f"for {fam.name} (obs_dim {fam.obs_dim}, act_dim {fam.act_dim})")
+        if a[k].dtype.kind == "f" and not np.isfinite(a[k]).all():
+            raise DatasetError(f"{path}: '{k}' has {int((~np.isfinite(a[k])).sum())} "
+                               f"non-finite values")
+    if n == 0:
+        raise DatasetError(f"{path}: the dataset is empty")
+    if a["task"].min() < 0 or a["task"].max() >= fam.n_tasks:
+        raise DatasetError(f"{path}: task ids {a['task'].min()}..{a['task'].max()} are outside "
+                           f"{fam.name}'s 0-{fam.n_tasks - 1}")
+    if np.abs(a["act"]).max() > 1.0 + 1e-6:
+        raise DatasetError(f"{path}: actions leave the policy box [-1, 1]")
+
+
+def load_dataset(family: str, kind: str = "expert", data_dir="data") -> Dataset:
+    """Load and check `<data_dir>/<family>/<kind>.npz` + its sidecar. Raises DatasetError
+    saying what is wrong (missing, unreadable, another family, bad shapes, non-finite)."""
+    fam = envs.get_family(family)
+    if kind not in DATA_KINDS:
+        raise DatasetError(f"unknown dataset kind {kind!r}; choose one of {', '.join(DATA_KINDS)}")
+    npz, side = dataset_paths(data_dir, family, kind)
+    hint = f"run `python collect.py --env {family} --data-dir {data_dir}` to create it"
+    for p in (npz, side):
+        if not p.exists():
+            raise DatasetError(f"no dataset file {p}; {hint}")
+    try:
+        meta = json.loads(side.read_text())
+    except (OSError, ValueError) as e:
+        raise DatasetError(f"{side}: unreadable JSON sidecar ({e}); {hint}") from None
+    if meta.get("family") != family or meta.get("kind") != kind:
+        raise DatasetError(f"{side}: holds family {meta.get('family')!r} kind "
+                           f"{meta.get('kind')!r}, but {family!r} {kind!r} was asked for")
+    if meta.get("format") != FORMAT_VERSION:
+        raise DatasetError(f"{side}: format {meta.get('format')!r}, this code reads "
+                           f"{FORMAT_VERSION}; {hint}")
+    try:
+        with np.load(npz, allow_pickle=False) as z:
+            missing = [k for k in FIELDS if k not in z.files]
+            if missing:
+                raise DatasetError(f"{npz}: missing arrays {missing}; {hint}")
+            arrays = {k: z[k] for k in FIELDS}
+    except DatasetError:
+        raise
+    except Exception as e:  # zip/pickle errors of a truncated or corrupted file
+        raise DatasetError(f"{npz}: corrupted or unreadable ({type(e).__name__}: {e}); "
+                           f"{hint}") from None
+    for k, t in FIELDS.items():
+        if arrays[k].dtype != t:
+            raise DatasetError(f"{npz}: '{k}' has dtype {arrays[k].dtype}, expected "
+                               f"{np.dtype(t)}")
+    _check_arrays(arrays, fam, npz)
+    if len(arrays["rew"]) != meta.get("n_transitions"):
+        raise DatasetError(f"{npz}: {len(arrays['rew'])} transitions but the sidecar says "
+                           f"{meta.get('n_transitions')}; the files do not belong together")
+    return Dataset(family, kind, arrays, meta)
+
+
+# ---------------------------------------------------------------------------------------------
+# Expert training (resumable)
+# ---------------------------------------------------------------------------------------------
+def parse_overrides(text: str, cls):
+    """"a=1,b=2.5" -> {"a": 1, "b": 2.5}, typed by the dataclass `cls`' field types."""
+    types = {f.name: {"int": int, "float": float, "str": str}.get(f.type, f.type)
+             for f in dataclasses.fields(cls)}
+    out = {}
+    for item in filter(None, (t.strip() for t in text.split(","))):
+        k, sep, v = item.partition("=")
+        if not sep or k not in types:
+            raise ValueError(f"bad override {item!r}; use key=value with key one of "
+                             f"{', '.join(types)}")
+        try:
+            out[k] = types[k](v)
+        except ValueError:
+            raise ValueError(f"bad value in override {item!r}: not a {types[k].__name__}") \
+                from None
+    return out
+
+
+def resolved_sac(cfg: CollectConfig) -> SACConfig:
+    sac = dataclasses.replace(sac_preset(cfg.env, cfg.preset),
+                              **parse_overrides(cfg.sac, SACConfig))
+    if cfg.steps:
+        sac.steps = cfg.steps
+        sac.capacity = min(sac.capacity, cfg.steps)
+        sac.seed_steps = min(sac.seed_steps, cfg.steps // 4)
+        sac.eval_every = min(sac.eval_every, max(1, cfg.steps // 5))
+    return sac
+
+
+def check_config(cfg: CollectConfig):
+    envs.get_family(cfg.env)
+    sac_preset(cfg.env, cfg.preset)
+    parse_overrides(cfg.sac, SACConfig)
+    for k in cfg.kinds.split(","):
+        if k not in DATA_KINDS:
+            raise ValueError(f"unknown dataset kind {k!r} in --kinds; choose from "
+                             f"{', '.join(DATA_KINDS)}")
+    if cfg.steps < 0 or cfg.n_trajectories < 0 or cfg.checkpoint_every < 0:
+        raise ValueError("--steps, --n-trajectories and --checkpoint-every must be >= 0")
+    if cfg.device.startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError(f"--device {cfg.device}: CUDA is not available on this machine")
+    if not (cfg.device == "cpu" or cfg.device.startswith("cuda")):
+        raise ValueError(f"--device {cfg.device!r}: use 'cpu' or 'cuda'")
+
+
+def _run_key(cfg: CollectConfig, sac: SACConfig) -> dict:
+    return {"env": cfg.env, "seed": cfg.seed, "sac": dataclasses.asdict(sac)}
+
+
+def train_experts(cfg: CollectConfig, _interrupt_at: int | None = None) -> Path:
+    """Train one SAC expert per task (all tasks batched). Resumes from `sac/ckpt.pt` when it
+    exists. Writes `sac/actor_step{N}.pt` snapshots with their evaluation returns at every
+    evaluation, and returns the run folder. `_interrupt_at` (tests) simulates a kill."""
+    fam = envs.get_family(cfg.env)
+    sac_cfg = resolved_sac(cfg)
+    run = Path(cfg.data_dir) / cfg.env / "sac"
+    ckpt_path = run / "ckpt.pt"
+    tasks = list(range(fam.n_tasks))
+    n = len(tasks)
+    key = _run_key(cfg, sac_cfg)
+    ckpt_every = cfg.checkpoint_every or sac_cfg.eval_every
+
+    set_seed(cfg.seed)
+    agent = SAC(n, fam.obs_dim, fam.act_dim, sac_cfg, cfg.device)
+    replay = Replay(n, sac_cfg.capacity, fam.obs_dim, fam.act_dim, cfg.device)
+    venv = envs.TaskVecEnv(cfg.env, tasks, seed=cfg.seed)
+    obs, _ = venv.reset()
+    rng = np.random.default_rng(cfg.seed)
+    step, history = 0, {"step": [], "returns": []}
+    if ckpt_path.exists():
+        ck = torch.load(ckpt_path, weights_only=False)
+        if ck["key"] != key:
+            raise ValueError(f"{ckpt_path} was written with other settings "
+                             f"({ck['key']}); use another --data-dir or delete {run}")
+        if ck["step"] >= sac_cfg.steps:
+            summarize(ck["history"])
+            return run
+        agent.load_state_dict(ck["agent"])
+        replay.load_state_dict(ck["replay"])
+        venv.set_state(ck["venv"])
+        obs, step, history = ck["obs"], ck["step"], ck["history"]
+        rng.bit_generator.state = ck["np_rng"]
+        torch.set_rng_state(ck["torch_rng"])
+        if ck.get("cuda_rng") is not None and torch.cuda.is_available():
+            torch.cuda.set_rng_state_all(ck["cuda_rng"])
+        print(f"[collect] resuming {cfg.env} SAC from step {step} ({ckpt_path})")
+    else:
+        rand = rollout(cfg.env, tasks, random_policy(fam.act_dim, cfg.seed + 100),
+                       sac_cfg.eval_episodes, cfg.seed + 100)[0].mean(1)
+        history["random"] = rand.tolist()
+        if cfg.env == "point_robot":  # the scripted optimum, on the same evaluation episodes
+            goals = np.array([t["goal"] for t in fam.tasks])
+            history["oracle"] = rollout(cfg.env, tasks, lambda o: envs.point_robot_oracle(o, goals),
+                                        sac_cfg.eval_episodes, cfg.seed + 100)[0].mean(1).tolist()
+
+    def save_ckpt():
+        torch_save(ckpt_path, {
+            "key": key, "step": step, "agent": agent.state_dict(),
+            "replay": replay.state_dict(), "venv": venv.get_state(), "obs": obs,
+            "history": history, "np_rng": rng.bit_generator.state,
+            "torch_rng": torch.get_rng_state(),
+            "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None})
+
+    bar = tqdm(total=sac_cfg.steps, initial=step, desc=f"SAC {cfg.env} ({n} tasks)",
+               unit="step", dynamic_ncols=True, file=sys.stdout, mininterval=2.0)
+    info = {}
+    while step < sac_cfg.steps:
+        if _interrupt_at is not None and step == _interrupt_at:
+            raise KeyboardInterrupt(f"simulated kill at step {step}")
+        if step < sac_cfg.seed_steps:
+            act = rng.uniform(-1.0, 1.0, (n, fam.act_dim))
+        else:
+            act = agent.act(obs, sample=True)
+        next_obs, rew, term, trunc, vinfo = venv.step(act)
+        # bootstrap through time limits, not through falls (pytorch_sac `not_done_no_max`)
+        replay.add(obs=obs, act=act, rew=rew, next_obs=vinfo["final_obs"],
+                   not_done=1.0 - term.astype(np.float32))
+        obs = next_obs
+        step += 1
+        if step > sac_cfg.seed_steps:
+            info = agent.update(**replay.sample(sac_cfg.batch))
+        if step % sac_cfg.eval_every == 0 or step == sac_cfg.steps:
+            ret = rollout(cfg.env, tasks, lambda o: agent.act(o, sample=False),
+                          sac_cfg.eval_episodes, cfg.seed + 100)[0].mean(1)
+            history["step"].append(step)
+            history["returns"].append(ret.tolist())
+            torch_save(run / f"actor_step{step}.pt", agent.actor.state_dict())
+            bar.set_postfix(ret=f"{ret.mean():.2f}", min=f"{ret.min():.2f}",
+                            alpha=f"{agent.log_alpha.exp().mean().item():.3f}",
+                            **({"q_loss": f"{info['critic_loss']:.3g}"} if info else {}))
+        if step % ckpt_every == 0 or step == sac_cfg.steps:
+            save_ckpt()
+        bar.update(1)
+    bar.close()
+    summarize(history)
+    return run
+
+
+def summarize(history: dict):
+    """Print the final evaluation returns (and, on point_robot, their ratio to the oracle)."""
+    final = np.array(history["returns"][-1])
+    line = (f"[collect] step {history['step'][-1]}: expert return mean {final.mean():.2f} "
+            f"(min {final.min():.2f}), random {np.mean(history['random']):.2f}")
+    if "oracle" in history:
+        ratio = np.array(history["oracle"]) / final  # returns are negative: oracle/expert <= 1
+        line += (f", oracle {np.mean(history['oracle']):.2f}; expert reaches "
+                 f"{100 * ratio.min():.1f}% (worst task {int(ratio.argmin())}) to "
+                 f"{100 * ratio.max():.1f}% of the oracle's return")
+    print(line)
+    curve = ", ".join(f"{s}: {np.mean(r):.1f}" for s, r in zip(history["step"], history["returns"]))
+    print(f"[collect] evaluation return by step (mean over tasks): {curve}")
+
+
+# ---------------------------------------------------------------------------------------------
+# Datasets from checkpoints: expert / medium / mixed (paper Table 4)
+# ---------------------------------------------------------------------------------------------
+def _actor_from(run: Path, fam: envs.Family, sac_cfg: SACConfig, steps_per_task, device):
+    """An Actor whose task-k weights come from the snapshot at steps_per_task[k]."""
+    snaps = {s: torch.load(run / f"actor_step{s}.pt", map_location=device)
+             for s in set(steps_per_task)}
+    sd = {k: torch.stack([snaps[s][k][t] for t, s in enumerate(steps_per_task)])
+          for k in snaps[steps_per_task[0]]}
+    actor = Actor(fam.n_tasks, fam.obs_dim, fam.act_dim, sac_cfg).to(device)
+    actor.load_state_dict(sd)
+    return actor
+
+
+def _policy(actor, device, sample=True):
+    @torch.no_grad()
+    def act(obs):
+        o = torch.as_tensor(obs, dtype=torch.float32, device=device).unsqueeze(1)
+        mu, std = actor(o)
+        a = tanh_gaussian_sample(mu, std)[0] if sample else torch.tanh(mu)
+        return a.squeeze(1).cpu().numpy()
+    return act
+
+
+def choose_checkpoints(history: dict, kind: str) -> list[list[int]]:
+    """Snapshot steps per task. expert: the final one. medium: per task, the snapshot whose
+    evaluation return is closest to the midpoint of random and final (expert) return.
+    mixed: 5 snapshots spread evenly along training (20%, 40%, ..., 100%), equal shares."""
+    steps = history["step"]
+    rets = np.array(history["returns"])  # [n_snapshots, n_tasks]
+    n_tasks = rets.shape[1]
+    if kind == "expert":
+        return [[steps[-1]] for _ in range(n_tasks)]
+    if kind == "medium":
+        mid = 0.5 * (np.array(history["random"]) + rets[-1])
+        best = np.abs(rets - mid).argmin(0)
+        return [[steps[j]] for j in best]
+    picks = [steps[int(np.abs(np.array(steps) - f * steps[-1]).argmin())]
+             for f in (0.2, 0.4, 0.6, 0.8, 1.0)]
+    return [picks for _ in range(n_tasks)]
+
+
+def make_datasets(cfg: CollectConfig, run: Path) -> list[Path]:
+    fam = envs.get_family(cfg.env)
+    sac_cfg = resolved_sac(cfg)
+    ck = torch.load(run / "ckpt.pt", weights_only=False)
+    history = ck["history"]
+    n_traj = cfg.n_trajectories or fam.hparams["n_trajectories"]
+    written = []
+    for kind in cfg.kinds.split(","):
+        npz, side = dataset_paths(cfg.data_dir, cfg.env, kind)
+        meta_key = {"sac_run": _run_key(cfg, sac_cfg), "n_trajectories": n_traj}
+        if npz.exists() and side.exists():
+            try:
+                if json.loads(side.read_text()).get("source") == meta_key:
+                    written.append(npz)
+                    continue  # already collected with these settings
+            except ValueError:
+                pass
+        picks = choose_checkpoints(history, kind)
+        n_parts = len(picks[0])
+        share = [n_traj // n_parts + (i < n_traj % n_parts) for i in range(n_parts)]
+        parts, part_returns = [], []
+        for i in range(n_parts):
+            actor = _actor_from(run, fam, sac_cfg, [p[i] for p in picks], cfg.device)
+            ret, trans = rollout(cfg.env, list(range(fam.n_tasks)), _policy(actor, cfg.device),
+                                 share[i], cfg.seed + 1 + 1000 * i, record=True)
+            if i:  # episode ids continue across the parts of a mixed dataset
+                for k, t in enumerate(trans):
+                    t["episode"] = t["episode"] + sum(share[:i])
+            parts.append(trans)
+            part_returns.append(ret.mean(1).tolist())
+        arrays = {k: np.concatenate([parts[i][t][k] for t in range(fam.n_tasks)
+                                     for i in range(n_parts)]) for k in FIELDS}
+        meta = {"source": meta_key, "obs_dim": fam.obs_dim, "act_dim": fam.act_dim,
+                "tasks": fam.tasks, "train_ids": fam.train_ids, "test_ids": fam.test_ids,
+                "seed": cfg.seed, "preset": cfg.preset, "sac_config": dataclasses.asdict(sac_cfg),
+                "checkpoints": picks, "part_returns": part_returns,
+                "dataset_return": (np.array(part_returns).T @ np.array(share) / n_traj).tolist(),
+                "random_return": history["random"],
+                "checkpoint_returns": dict(zip(map(str, history["step"]), history["returns"])),
+                "command": "python collect.py " + " ".join(sys.argv[1:])}
+        save_dataset(cfg.data_dir, cfg.env, kind, arrays, meta)
+        r = np.array(meta["dataset_return"])
+        print(f"[collect] {npz}: {len(arrays['rew'])} transitions, return mean {r.mean():.2f} "
+              f"(min {r.min():.2f}, max {r.max():.2f})")
+        written.append(npz)
+    return written
+
+
+# ---------------------------------------------------------------------------------------------
+# Benchmark: batched vs sequential SAC updates
+# ---------------------------------------------------------------------------------------------
+def bench(n_tasks=10, obs_dim=20, act_dim=6, hidden=256, batch=256, seconds=8.0):
+    """Updates/s of `n_tasks` tasks trained as one batched SAC vs the same tasks trained one
+    after another (default 2x256, batch 256, cheetah dims), measured in this run."""
+    cfg = SACConfig(hidden=hidden, batch=batch)
+
+    def rate(n, repeat):
+        agent = SAC(n, obs_dim, act_dim, cfg)
+        g = torch.Generator().manual_seed(0)
+        b = {"obs": torch.randn(n, batch, obs_dim, generator=g),
+             "act": torch.rand(n, batch, act_dim, generator=g) * 2 - 1,
+             "rew": torch.randn(n, batch, generator=g),
+             "next_obs": torch.randn(n, batch, obs_dim, generator=g),
+             "not_done": torch.ones(n, batch)}
+        for _ in range(5):
+            agent.update(**b)
+        t0, k = time.perf_counter(), 0
+        while time.perf_counter() - t0 < seconds:
+            agent.update(**b)
+            k += 1
+        return k / (time.perf_counter() - t0) / repeat
+
+    batched = rate(n_tasks, 1)          # one update = all 10 tasks
+    sequential = rate(1, n_tasks)       # one task's update; 10 of them per round
+    print(f"SAC 2x{hidden}, batch {batch}, obs {obs_dim}, act {act_dim}, torch threads "
+          f"{torch.get_num_threads()}")
+    print(f"  batched    ({n_tasks} tasks in one net): {batched:8.1f} rounds/s "
+          f"({batched * n_tasks:.0f} task-updates/s)")
+    print(f"  sequential ({n_tasks} tasks one by one): {sequential:8.1f} rounds/s "
+          f"({sequential * n_tasks:.0f} task-updates/s)")
+    print(f"  speed-up: {batched / sequential:.2f}x")
+    return batched, sequential
+
+
+# ---------------------------------------------------------------------------------------------
+def main(cfg: CollectConfig):
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    if cfg.bench:
+        bench()  # the size the issue asks for: 10 tasks, 2x256, batch 256
+        bench(n_tasks=20, obs_dim=2, act_dim=2, hidden=64)  # the point_robot CPU preset
+        return
+    t0 = time.time()
+    run = train_experts(cfg)
+    make_datasets(cfg, run)
+    print(f"[collect] {cfg.env}: done in {time.time() - t0:.0f} s")
+
+
+if __name__ == "__main__":
+    main(parse_config(CollectConfig, description="Train SAC experts and write the offline "
+                      "datasets of one GENTLE task family.", checks=check_config))

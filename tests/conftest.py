@@ -1,0 +1,14 @@
+import pytest
+
+import collect
+
+
+@pytest.fixture(scope="session")
+def tiny_data(tmp_path_factory):
+    """point_robot datasets from a tiny SAC run (shared by the gentle and baseline tests)."""
+    d = tmp_path_factory.mktemp("data")
+    cfg = collect.CollectConfig(env="point_robot", data_dir=str(d), steps=600, n_trajectories=10,
+                                sac="hidden=32,batch=64,seed_steps=200,eval_every=300,"
+                                    "eval_episodes=2")
+    collect.make_datasets(cfg, collect.train_experts(cfg))
+    return d

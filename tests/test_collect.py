@@ -1,0 +1,213 @@
+"""collect.py: batched SAC, resumable expert training, dataset format and loader errors."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import collect
+import envs
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = "hidden=32,batch=64,seed_steps=200,eval_every=300,eval_episodes=2"
+
+
+def tiny_cfg(tmp_path, steps=600, **kw):
+    return collect.CollectConfig(env="point_robot", data_dir=str(tmp_path), steps=steps,
+                                 sac=TINY, n_trajectories=5, **kw)
+
+
+# ---------------------------------------------------------------------------- batched SAC
+def test_batched_tasks_are_independent():
+    """Each task's update depends only on its own batch: changing task 1's data leaves task 0's
+    new weights unchanged (losses are summed over tasks, Adam is elementwise)."""
+    cfg = collect.SACConfig(hidden=16, batch=32)
+
+    def run(perturb):
+        torch.manual_seed(0)
+        agent = collect.SAC(2, 3, 2, cfg)
+        g = torch.Generator().manual_seed(1)
+        b = {"obs": torch.randn(2, 32, 3, generator=g), "act": torch.rand(2, 32, 2, generator=g),
+             "rew": torch.randn(2, 32, generator=g), "next_obs": torch.randn(2, 32, 3, generator=g),
+             "not_done": torch.ones(2, 32)}
+        if perturb:
+            for k in ("obs", "rew", "next_obs"):
+                b[k][1] = b[k][1] * 3 + 1
+        torch.manual_seed(2)
+        for _ in range(3):
+            agent.update(**b)
+        return agent
+
+    a, b = run(False), run(True)
+    for (name, p), q in zip(a.actor.named_parameters(), b.actor.parameters()):
+        torch.testing.assert_close(p[0], q[0], rtol=0, atol=0, msg=name)
+        assert not torch.equal(p[1], q[1])
+    # critic members are [Q1 of tasks 0..n-1, Q2 of tasks 0..n-1]
+    for p, q in zip(a.critic.parameters(), b.critic.parameters()):
+        torch.testing.assert_close(p[[0, 2]], q[[0, 2]], rtol=0, atol=0)
+    assert a.log_alpha[0] == b.log_alpha[0] and a.log_alpha[1] != b.log_alpha[1]
+
+
+def test_tanh_gaussian_log_prob_matches_torch():
+    torch.manual_seed(0)
+    mu, std = torch.randn(3, 5, 2), torch.rand(3, 5, 2) + 0.1
+    a, logp = collect.tanh_gaussian_sample(mu, std)
+    dist = torch.distributions.TransformedDistribution(
+        torch.distributions.Normal(mu, std), [torch.distributions.TanhTransform(cache_size=1)])
+    torch.testing.assert_close(logp, dist.log_prob(a).sum(-1), rtol=1e-4, atol=1e-4)
+    assert a.abs().max() < 1
+
+
+def test_critic_head_fast_path_equals_bmm():
+    layer = collect.BatchedLinear(4, 7, 1)
+    x = torch.randn(4, 9, 7)
+    torch.testing.assert_close(layer(x), torch.baddbmm(layer.bias, x, layer.weight))
+
+
+# ---------------------------------------------------------------------- learning + datasets
+def test_sac_learns_point_robot_tiny_budget(tmp_path):
+    cfg = tiny_cfg(tmp_path, steps=1500)
+    run = collect.train_experts(cfg)
+    hist = torch.load(run / "ckpt.pt", weights_only=False)["history"]
+    random, final = np.mean(hist["random"]), np.mean(hist["returns"][-1])
+    assert random < -18 and final > -12, (random, final)  # standing still is about -20
+    paths = collect.make_datasets(cfg, run)
+    assert [p.name for p in paths] == ["expert.npz", "medium.npz", "mixed.npz"]
+    ds = collect.load_dataset("point_robot", "expert", tmp_path)
+    assert len(ds) == 20 * 5 * 20  # 20 tasks x 5 episodes x 20 steps
+    assert ds.arrays["truncated"].sum() == 100 and not ds.arrays["terminated"].any()
+    np.testing.assert_allclose(np.mean(ds.meta["dataset_return"]), final, atol=3.0)
+    # consecutive rows of an episode chain: next_obs[t] == obs[t+1]
+    t0 = ds.task(0)
+    same_ep = t0["episode"][1:] == t0["episode"][:-1]
+    np.testing.assert_array_equal(t0["next_obs"][:-1][same_ep], t0["obs"][1:][same_ep])
+    mixed = collect.load_dataset("point_robot", "mixed", tmp_path)
+    assert len(mixed) == len(ds) and len(mixed.meta["checkpoints"][0]) == 5
+    assert sorted(set(mixed.task(3)["episode"])) == list(range(5))
+
+
+def test_interrupted_run_resumes_identically(tmp_path):
+    a = tiny_cfg(tmp_path / "a", checkpoint_every=200)
+    collect.make_datasets(a, collect.train_experts(a))
+    b = tiny_cfg(tmp_path / "b", checkpoint_every=200)
+    with pytest.raises(KeyboardInterrupt):
+        collect.train_experts(b, _interrupt_at=450)  # killed between checkpoints 400 and 600
+    ck = torch.load(tmp_path / "b/point_robot/sac/ckpt.pt", weights_only=False)
+    assert ck["step"] == 400
+    collect.make_datasets(b, collect.train_experts(b))
+    wa = torch.load(tmp_path / "a/point_robot/sac/ckpt.pt", weights_only=False)
+    wb = torch.load(tmp_path / "b/point_robot/sac/ckpt.pt", weights_only=False)
+    for k, v in wa["agent"]["actor"].items():
+        torch.testing.assert_close(v, wb["agent"]["actor"][k], rtol=0, atol=0)
+    for kind in collect.DATA_KINDS:
+        da = collect.load_dataset("point_robot", kind, tmp_path / "a")
+        db = collect.load_dataset("point_robot", kind, tmp_path / "b")
+        for k in collect.FIELDS:
+            np.testing.assert_array_equal(da.arrays[k], db.arrays[k])
+
+
+def test_rerun_with_other_settings_is_refused(tmp_path):
+    cfg = tiny_cfg(tmp_path, steps=300)
+    collect.train_experts(cfg)
+    with pytest.raises(ValueError, match="other settings"):
+        collect.train_experts(tiny_cfg(tmp_path, steps=400))
+
+
+def test_choose_checkpoints():
+    hist = {"step": [100, 200, 300, 400, 500], "random": [-20.0, -10.0],
+            "returns": [[-19, -9], [-15, -8], [-11, -6], [-6, -3], [-5, -2]]}
+    assert collect.choose_checkpoints(hist, "expert") == [[500], [500]]
+    # midpoints: task 0 (-20 + -5) / 2 = -12.5 -> -11 @300; task 1 (-10 + -2) / 2 = -6 -> 300
+    assert collect.choose_checkpoints(hist, "medium") == [[300], [300]]
+    assert collect.choose_checkpoints(hist, "mixed") == [[100, 200, 300, 400, 500]] * 2
+
+
+# ------------------------------------------------------------------------- dataset format
+def _fake(n=40, fam=envs.get_family("point_robot"), seed=0):
+    rng = np.random.default_rng(seed)
+    return {"obs": rng.normal(size=(n, fam.obs_dim)), "act": rng.uniform(-1, 1, (n, fam.act_dim)),
+            "rew": rng.normal(size=n), "next_obs": rng.normal(size=(n, fam.obs_dim)),
+            "terminated": np.zeros(n, bool), "truncated": np.arange(n) % 20 == 19,
+            "task": np.repeat([0, 1], n // 2), "episode": np.zeros(n)}
+
+
+def test_dataset_round_trip(tmp_path):
+    arrays = _fake()
+    collect.save_dataset(tmp_path, "point_robot", "expert", arrays, {"seed": 3})
+    ds = collect.load_dataset("point_robot", "expert", tmp_path)
+    assert ds.meta["seed"] == 3 and ds.meta["family"] == "point_robot" and len(ds) == 40
+    for k, t in collect.FIELDS.items():
+        assert ds.arrays[k].dtype == t
+        np.testing.assert_array_equal(ds.arrays[k], np.asarray(arrays[k]).astype(t))
+    assert len(ds.task(1)["rew"]) == 20
+    assert not list(tmp_path.rglob(".*tmp*"))  # atomic writes leave no temporary files
+
+
+def test_dataset_errors(tmp_path):
+    with pytest.raises(collect.DatasetError, match=r"no dataset file .*expert.npz.*collect.py"):
+        collect.load_dataset("point_robot", "expert", tmp_path)
+    with pytest.raises(collect.DatasetError, match="unknown dataset kind 'best'"):
+        collect.load_dataset("point_robot", "best", tmp_path)
+    with pytest.raises(ValueError, match="unknown task family"):
+        collect.load_dataset("pointrobot", "expert", tmp_path)
+    collect.save_dataset(tmp_path, "point_robot", "expert", _fake(), {})
+    npz, side = collect.dataset_paths(tmp_path, "point_robot", "expert")
+    good = npz.read_bytes()
+    # corrupted (truncated) archive
+    npz.write_bytes(good[: len(good) // 2])
+    with pytest.raises(collect.DatasetError, match="corrupted or unreadable"):
+        collect.load_dataset("point_robot", "expert", tmp_path)
+    npz.write_bytes(good)
+    # sidecar of another family, or broken
+    meta = json.loads(side.read_text())
+    side.write_text(json.dumps({**meta, "family": "ant_dir"}))
+    with pytest.raises(collect.DatasetError, match="holds family 'ant_dir'"):
+        collect.load_dataset("point_robot", "expert", tmp_path)
+    side.write_text("{not json")
+    with pytest.raises(collect.DatasetError, match="unreadable JSON"):
+        collect.load_dataset("point_robot", "expert", tmp_path)
+    side.write_text(json.dumps({**meta, "n_transitions": 41}))
+    with pytest.raises(collect.DatasetError, match="do not belong together"):
+        collect.load_dataset("point_robot", "expert", tmp_path)
+    side.write_text(json.dumps(meta))
+    # a point_robot file read as cheetah_vel: wrong dims
+    d2 = tmp_path / "cheetah_vel"
+    d2.mkdir()
+    (d2 / "expert.npz").write_bytes(good)
+    (d2 / "expert.json").write_text(json.dumps({**meta, "family": "cheetah_vel"}))
+    with pytest.raises(collect.DatasetError, match=r"'obs' has shape \(40, 2\), expected \(40, 20\)"):
+        collect.load_dataset("cheetah_vel", "expert", tmp_path)
+    # non-finite and out-of-range values are refused at save time too
+    bad = _fake()
+    bad["rew"][3] = np.nan
+    with pytest.raises(collect.DatasetError, match="'rew' has 1 non-finite"):
+        collect.save_dataset(tmp_path, "point_robot", "expert", bad, {})
+    bad = _fake()
+    bad["task"][0] = 20
+    with pytest.raises(collect.DatasetError, match="task ids"):
+        collect.save_dataset(tmp_path, "point_robot", "expert", bad, {})
+    collect.load_dataset("point_robot", "expert", tmp_path)  # the good file is untouched
+
+
+# ------------------------------------------------------------------------------------ CLI
+@pytest.mark.parametrize("args,msg", [
+    (["--env", "cheetah"], "unknown task family 'cheetah'"),
+    (["--kinds", "expert,best"], "unknown dataset kind 'best'"),
+    (["--sac", "width=3"], "bad override 'width=3'"),
+    (["--sac", "hidden=big"], "not a int"),
+    (["--preset", "gpu"], "unknown preset 'gpu'"),
+    (["--steps", "-5"], "must be >= 0"),
+])
+def test_cli_errors(args, msg, tmp_path):
+    p = subprocess.run([sys.executable, str(ROOT / "collect.py"), "--data-dir", str(tmp_path),
+                        *args], capture_output=True, text=True, cwd=ROOT)
+    assert p.returncode == 2 and msg in p.stderr and "Traceback" not in p.stderr, p.stderr
+
+
+def test_bench_prints_ratio(capsys):
+    collect.bench(n_tasks=2, obs_dim=3, act_dim=2, seconds=0.05)
+    assert "speed-up" in capsys.readouterr().out
