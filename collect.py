@@ -43,7 +43,7 @@ import math
 import os
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -235,6 +235,16 @@ def tanh_gaussian_sample(mu, std):
     return torch.tanh(u), log_prob
 
 
+@torch.no_grad()
+def actor_act(actor: Actor, obs: np.ndarray, sample: bool, device) -> np.ndarray:
+    """obs [n, obs_dim] (one row per task) -> actions [n, act_dim] in [-1, 1]: a sample of the
+    tanh-Gaussian, or its mode tanh(mu) when not `sample`."""
+    o = torch.as_tensor(obs, dtype=torch.float32, device=device).unsqueeze(1)
+    mu, std = actor(o)
+    a = tanh_gaussian_sample(mu, std)[0] if sample else torch.tanh(mu)
+    return a.squeeze(1).cpu().numpy()
+
+
 class DoubleQ(nn.Module):
     """Twin critics for n tasks as one batched MLP over 2n members. -> (q1, q2) each [n, B]."""
 
@@ -272,13 +282,8 @@ class SAC:
         self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.lr)
         self.updates = 0
 
-    @torch.no_grad()
     def act(self, obs: np.ndarray, sample: bool) -> np.ndarray:
-        """obs [n, obs_dim] (one row per task) -> actions [n, act_dim] in [-1, 1]."""
-        o = torch.as_tensor(obs, dtype=torch.float32, device=self.device).unsqueeze(1)
-        mu, std = self.actor(o)
-        a = tanh_gaussian_sample(mu, std)[0] if sample else torch.tanh(mu)
-        return a.squeeze(1).cpu().numpy()
+        return actor_act(self.actor, obs, sample, self.device)
 
     def update(self, obs, act, rew, next_obs, not_done) -> dict:
         """One SAC step for every task. Inputs [n, B, dim]; rew, not_done [n, B]."""
@@ -668,7 +673,8 @@ def summarize(history: dict):
                  f"{100 * ratio.min():.1f}% (worst task {int(ratio.argmin())}) to "
                  f"{100 * ratio.max():.1f}% of the oracle's return")
     print(line)
-    curve = ", ".join(f"{s}: {np.mean(r):.1f}" for s, r in zip(history["step"], history["returns"]))
+    curve = ", ".join(f"{s}: {np.mean(r):.1f}"
+                      for s, r in zip(history["step"], history["returns"]))
     print(f"[collect] evaluation return by step (mean over tasks): {curve}")
 
 
@@ -684,16 +690,6 @@ def _actor_from(run: Path, fam: envs.Family, sac_cfg: SACConfig, steps_per_task,
     actor = Actor(fam.n_tasks, fam.obs_dim, fam.act_dim, sac_cfg).to(device)
     actor.load_state_dict(sd)
     return actor
-
-
-def _policy(actor, device, sample=True):
-    @torch.no_grad()
-    def act(obs):
-        o = torch.as_tensor(obs, dtype=torch.float32, device=device).unsqueeze(1)
-        mu, std = actor(o)
-        a = tanh_gaussian_sample(mu, std)[0] if sample else torch.tanh(mu)
-        return a.squeeze(1).cpu().numpy()
-    return act
 
 
 def choose_checkpoints(history: dict, kind: str) -> list[list[int]]:
@@ -737,7 +733,8 @@ def make_datasets(cfg: CollectConfig, run: Path) -> list[Path]:
         parts, part_returns = [], []
         for i in range(n_parts):
             actor = _actor_from(run, fam, sac_cfg, [p[i] for p in picks], cfg.device)
-            ret, trans = rollout(cfg.env, list(range(fam.n_tasks)), _policy(actor, cfg.device),
+            ret, trans = rollout(cfg.env, list(range(fam.n_tasks)),
+                                 lambda o: actor_act(actor, o, True, cfg.device),
                                  share[i], cfg.seed + 1 + 1000 * i, record=True)
             if i:  # episode ids continue across the parts of a mixed dataset
                 for k, t in enumerate(trans):

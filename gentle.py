@@ -57,6 +57,7 @@ class Config:
     tag: str = "default"
     quick: bool = False             # small budget that finishes in minutes on a CPU
     threads: int = 0                # torch CPU threads (0: torch default)
+    bench: bool = False             # print gradient steps/s at the official sizes and exit
     # Schedule (official: 500 iterations x 400 gradient steps)
     iterations: int = 500
     steps_per_iter: int = 400
@@ -264,6 +265,8 @@ class Policy(nn.Module):
     def __init__(self, obs_dim, act_dim, latent, hidden):
         super().__init__()
         self.trunk = mlp(obs_dim + latent, hidden, 2 * act_dim)
+        nn.init.uniform_(self.trunk[-1].weight, -1e-3, 1e-3)  # official: heads U(+-1e-3)
+        nn.init.uniform_(self.trunk[-1].bias, -1e-3, 1e-3)
 
     def forward(self, obs, z, deterministic=False):
         mu, log_std = self.trunk(torch.cat([obs, z], -1)).chunk(2, -1)
@@ -273,17 +276,17 @@ class Policy(nn.Module):
 
 
 class Critics(nn.Module):
-    """Two Q-networks Q(s, a, z), evaluated as one batched 2-member MLP. -> [2, ...]."""
+    """Two Q-networks Q(s, a, z) -> [2, ...]. (Two plain MLPs: on CPU they beat one batched
+    2-member MLP at these sizes, 1.2-1.4x measured.)"""
 
     def __init__(self, obs_dim, act_dim, latent, hidden):
         super().__init__()
-        self.net = BatchedMLP(2, obs_dim + act_dim + latent, hidden, 1, 3)
+        self.q1 = mlp(obs_dim + act_dim + latent, hidden, 1)
+        self.q2 = mlp(obs_dim + act_dim + latent, hidden, 1)
 
     def forward(self, obs, act, z):
         x = torch.cat([obs, act, z], -1)
-        shape = x.shape[:-1]
-        x = x.reshape(1, -1, x.shape[-1]).expand(2, -1, -1)
-        return self.net(x).view(2, *shape)
+        return torch.stack([self.q1(x), self.q2(x)]).squeeze(-1)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -808,7 +811,59 @@ def save_representations(agent, cfg, data, path: Path, n: int = 400):
                                           task=np.repeat(d.task_ids, n)))
 
 
+def synthetic_data(family: str, n_per_task: int = 2000, seed: int = 0) -> collect.Dataset:
+    """Random transitions in dataset format (for benchmarks and tests without collection)."""
+    fam = envs.get_family(family)
+    rng = np.random.default_rng(seed)
+    n = n_per_task * fam.n_tasks
+    arrays = {"obs": rng.normal(size=(n, fam.obs_dim)).astype(np.float32),
+              "act": rng.uniform(-1, 1, (n, fam.act_dim)).astype(np.float32),
+              "rew": rng.normal(size=n).astype(np.float32),
+              "next_obs": rng.normal(size=(n, fam.obs_dim)).astype(np.float32),
+              "terminated": np.zeros(n, bool), "truncated": np.zeros(n, bool),
+              "task": np.repeat(np.arange(fam.n_tasks), n_per_task),
+              "episode": np.tile(np.arange(n_per_task) // fam.max_steps, fam.n_tasks)}
+    return collect.Dataset(family, "expert", arrays, {})
+
+
+def bench(family: str, seconds: float = 10.0, device="cpu") -> float:
+    """Gradient steps/s of Algorithm 2's inner step (TAE + TD3+BC, relabeled context) at the
+    official sizes: meta-batch 10 x 256, the family's network width."""
+    cfg = resolve(Config(env=family, device=device))
+    fam = envs.get_family(family)
+    dev = torch.device(device)
+    ds = synthetic_data(family)
+    m = np.zeros(fam.obs_dim, np.float32)
+    data = TaskData(ds, fam.train_ids, m, m + 1, dev, True)
+    agent = GENTLE(cfg, fam, dev)
+    dyn = Dynamics(len(fam.train_ids), cfg.ensemble, fam.obs_dim, fam.act_dim, cfg.hidden,
+                   fam.hparams["use_next_obs"]).to(dev).eval()
+    rel = relabel(data, dyn, agent.tae, agent.policy, cfg)
+    T = len(fam.train_ids)
+
+    def step():
+        rows = torch.randperm(T, device=dev)[:min(cfg.meta_batch, T)]
+        agent.update(data.sample(rows, cfg.batch), sample_context(data, rel, rows, cfg), rows)
+
+    for _ in range(5):
+        step()
+    t0, k = time.perf_counter(), 0
+    while time.perf_counter() - t0 < seconds:
+        step()
+        k += 1
+    rate = k / (time.perf_counter() - t0)
+    print(f"{family}: {rate:.1f} gradient steps/s (meta-batch {min(cfg.meta_batch, T)} x "
+          f"{cfg.batch}, nets 3x{cfg.hidden}, {torch.get_num_threads()} threads, {device})")
+    return rate
+
+
 def main(cfg: Config):
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    if cfg.bench:
+        for family in ("point_robot", "cheetah_vel"):
+            bench(family, device=cfg.device)
+        return
     final = train(cfg)
     print(f"[{final['algo']}] {cfg.env}: " + ", ".join(f"{k} {final[k]:.2f}" for k in HEADLINE))
 
