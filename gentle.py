@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import json
 import math
 import sys
 import time
@@ -101,6 +100,7 @@ class Config:
 
 QUICK = dict(iterations=30, steps_per_iter=100, eval_every=10, relabel_size=1024,
              dyn_max_epochs=60)
+QUICK_COLLECT_STEPS = 4000  # SAC steps per task when --quick has to collect its own datasets
 
 
 def parse_ratio(text: str) -> tuple[int, int]:
@@ -120,6 +120,8 @@ def resolve(cfg: Config) -> Config:
     fam = envs.get_family(cfg.env)
     hp = fam.hparams
     c = dataclasses.replace(cfg, **(QUICK if cfg.quick else {}))
+    if c.quick and c.data_dir == "data":  # quick datasets are weaker: keep them apart
+        c.data_dir = "data/quick"
     c.meta_batch = c.meta_batch or hp["meta_batch"]
     c.hidden = c.hidden or hp["net_size"]
     c.latent = c.latent or hp["latent_dim"]
@@ -631,7 +633,8 @@ def load_data(cfg: Config, fam, device):
             raise
         print(f"[gentle] {e.args[0].split(';')[0]}: collecting the {cfg.env} datasets first "
               f"(python collect.py --env {cfg.env} --data-dir {cfg.data_dir})")
-        c = collect.CollectConfig(env=cfg.env, data_dir=cfg.data_dir, seed=0, device=cfg.device)
+        c = collect.CollectConfig(env=cfg.env, data_dir=cfg.data_dir, seed=0, device=cfg.device,
+                                  steps=QUICK_COLLECT_STEPS if cfg.quick else 0)
         collect.make_datasets(c, collect.train_experts(c))
         return load_data(cfg, fam, device)
     train_ids = fam.train_ids[:cfg.n_train_tasks]

@@ -1,6 +1,11 @@
 import pytest
+import torch
 
 import collect
+
+# The test networks are tiny: one thread is faster for them than two (cpu_notes.md), and it keeps
+# results independent of the machine's core count.
+torch.set_num_threads(1)
 
 
 @pytest.fixture(scope="session")
