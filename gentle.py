@@ -17,8 +17,8 @@ Everything the paper leaves open follows the official code (LAMDA-RL/GENTLE @ ba
 `pretrain_dynamics.py`); where paper and code disagree this file follows the paper. Every
 deliberate difference is listed in the README's "Paper <-> code" table.
 
-Run: `python gentle.py --quick` (point_robot, a few minutes on a laptop CPU, collects the
-datasets first when they are missing) or `python gentle.py --env cheetah_vel --ratio 1:3`.
+Run: `python gentle.py --quick` (point_robot, small budget; collects small datasets first
+when they are missing) or `python gentle.py --env cheetah_vel --ratio 1:3`.
 """
 
 from __future__ import annotations
@@ -553,8 +553,7 @@ def evaluate(agent, family: str, task_ids, protocol: str, norm, offline: TaskDat
     fam = envs.get_family(family)
     T, L = len(task_ids), fam.max_steps
     episodes = episodes or max(1, 600 // L)
-    mean, std = (torch.as_tensor(x, device=device) for x in norm)
-    nz = lambda o: (torch.as_tensor(o, dtype=torch.float32, device=device) - mean) / std  # noqa
+    nz = normalizer(norm, device)
     use_next = fam.hparams["use_next_obs"]
     rows = torch.arange(T, device=device)
     venv = envs.TaskVecEnv(family, task_ids, seed=seed)
@@ -591,12 +590,19 @@ def evaluate(agent, family: str, task_ids, protocol: str, norm, offline: TaskDat
     return returns.mean(1)
 
 
+def normalizer(norm, device):
+    """Raw env observations (numpy [T, o]) -> normalised float32 tensors, with the dataset's
+    (mean, std) of the training tasks (official: installed into the env wrapper)."""
+    mean, std = (torch.as_tensor(x, device=device) for x in norm)
+    return lambda o: (torch.as_tensor(o, dtype=torch.float32, device=device) - mean) / std
+
+
 def collect_online_context(agent, venv, n: int, nz, device) -> torch.Tensor:
     """n online transitions per task from the meta-policy with z = 0 and stochastic actions,
     restarting episodes on done. -> [T, n, ctx_dim] (s, s' normalised; r raw)."""
     fam = venv.fam
     T = venv.num_envs
-    z0 = torch.zeros(T, agent_latent(agent), device=device)
+    z0 = torch.zeros(T, agent.cfg.latent, device=device)
     obs, _ = venv.reset()
     out = []
     for _ in range(n):
@@ -608,10 +614,6 @@ def collect_online_context(agent, venv, n: int, nz, device) -> torch.Tensor:
             parts.append(nz(info["final_obs"]))
         out.append(torch.cat(parts, -1))
     return torch.stack(out, 1)
-
-
-def agent_latent(agent) -> int:
-    return agent.cfg.latent
 
 
 # ---------------------------------------------------------------------------------------------
@@ -713,7 +715,7 @@ def train(cfg: Config, agent_cls=None, _interrupt_at: int | None = None) -> dict
         dyn = get_dynamics(cfg, fam, data["ctx"]) if cfg.relabel else None
     agent = agent_cls(cfg, fam, device)
     resolved = dataclasses.asdict(cfg)
-    ckpt_path, it, t_train, t_eval = out / "ckpt.pt", 0, 0.0, 0.0
+    ckpt_path, it, t_train, t_eval, res = out / "ckpt.pt", 0, 0.0, 0.0, None
     if ckpt_path.exists():
         ck = torch.load(ckpt_path, map_location=device, weights_only=False)
         if ck["config"] != resolved:
@@ -762,7 +764,7 @@ def train(cfg: Config, agent_cls=None, _interrupt_at: int | None = None) -> dict
                                    "train_s": t_train, "eval_s": t_eval})
         bar.update(1)
     bar.close()
-    if "res" not in locals():  # resumed after the last iteration: evaluate the final agent
+    if res is None:  # resumed after the last iteration: evaluate the final agent
         res = evaluate_all(agent, cfg, data, cfg.seed + 100)
     final = {**{k: res[k] for k in HEADLINE}, "per_task": {k: res[k + "_tasks"] for k in HEADLINE},
              "iteration": it, "grad_steps": agent.steps, "env": cfg.env, "algo": agent.algo,
@@ -799,8 +801,7 @@ def save_representations(agent, cfg, data, path: Path, n: int = 400):
     meta-policy with z = 0, then resampled with replacement, online_context transitions each)."""
     fam = agent.fam
     d = data["eval_test"]
-    mean, std = (torch.as_tensor(x, device=agent.device) for x in data["norm"])
-    nz = lambda o: (torch.as_tensor(o, dtype=torch.float32, device=agent.device) - mean) / std  # noqa
+    nz = normalizer(data["norm"], agent.device)
     venv = envs.TaskVecEnv(cfg.env, d.task_ids, seed=cfg.seed + 200)
     k = fam.hparams["online_context"]
     T = len(d.task_ids)

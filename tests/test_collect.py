@@ -209,5 +209,6 @@ def test_cli_errors(args, msg, tmp_path):
 
 
 def test_bench_prints_ratio(capsys):
-    collect.bench(n_tasks=2, obs_dim=3, act_dim=2, seconds=0.05)
-    assert "speed-up" in capsys.readouterr().out
+    batched, sequential = collect.bench(n_tasks=2, obs_dim=3, act_dim=2, seconds=0.05)
+    assert batched > 0 and sequential > 0
+    assert f"speed-up: {batched / sequential:.2f}x" in capsys.readouterr().out
