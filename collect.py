@@ -86,9 +86,8 @@ class SACConfig:
 # CPU presets: smaller nets and budgets that fit this 2-core machine. Every field not listed
 # keeps the official value. Measured outcomes are in the README.
 CPU_PRESETS: dict[str, dict] = {
-    "point_robot": dict(hidden=64, batch=256, lr=1e-3, target_entropy=3.0, steps=12_000,
-                        seed_steps=1000,
-                        capacity=12_000, eval_every=1000, eval_episodes=10),
+    "point_robot": dict(hidden=64, batch=256, lr=1e-3, steps=24_000, seed_steps=1000,
+                        capacity=24_000, eval_every=1000, eval_episodes=10),
     **{name: dict(hidden=256, batch=256, lr=3e-4, steps=steps, seed_steps=5000,
                   capacity=steps, eval_every=10_000, eval_episodes=1)
        for name, steps in (("cheetah_vel", 200_000), ("cheetah_dir", 200_000),
