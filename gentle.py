@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import hashlib
 import math
 import sys
 import time
@@ -84,6 +85,7 @@ class Config:
     # Relabeling (Sec. 4.3, Algorithm 1)
     relabel: bool = True            # --no-relabel: the context is real data only
     policy_relabel: bool = True     # --no-policy-relabel: keep the dataset's actions
+    relabel_action: str = "sample"  # 'sample' a ~ pi(.|s, z_i) (paper) or 'mean' tanh(mu) (code)
     ratio: str = ""                 # K1:K2, ego : other-task states ("": 1:3, cheetah_dir 1:1)
     relabel_size: int = 2560        # probing pairs per task per iteration (official 10 x 256)
     relabel_frac: float = 0.95      # share of relabeled transitions in a context batch
@@ -98,8 +100,10 @@ class Config:
     dyn_max_epochs: int = 300
 
 
-QUICK = dict(iterations=30, steps_per_iter=100, eval_every=10, relabel_size=1024,
-             dyn_max_epochs=60)
+# --quick: 3k gradient steps. Relabeling is off there (Table 3's "w/o relabeling" variant):
+# it pays off only after ~20k steps (measured, README "GENTLE"): before that the TAE, trained
+# on 95 % relabeled context, gives the policy a z that real contexts at evaluation do not.
+QUICK = dict(iterations=30, steps_per_iter=100, eval_every=10, relabel=False)
 QUICK_COLLECT_STEPS = 4000  # SAC steps per task when --quick has to collect its own datasets
 
 
@@ -135,6 +139,8 @@ def resolve(cfg: Config) -> Config:
                          f"{min(4, n_train)}-{n_train}")
     if c.objective not in ("recon", "contrastive"):
         raise ValueError(f"--objective {c.objective!r}: choose 'recon' or 'contrastive'")
+    if c.relabel_action not in ("sample", "mean"):
+        raise ValueError(f"--relabel-action {c.relabel_action!r}: choose 'sample' or 'mean'")
     if c.context_data not in collect.DATA_KINDS:
         raise ValueError(f"--context-data {c.context_data!r}: choose one of "
                          f"{', '.join(collect.DATA_KINDS)}")
@@ -208,6 +214,12 @@ def context_of(b: dict, use_next_obs: bool) -> torch.Tensor:
 # ---------------------------------------------------------------------------------------------
 # Networks
 # ---------------------------------------------------------------------------------------------
+def adam(params, lr):
+    """Adam with the fused kernel (CPU and CUDA): one kernel per step instead of several per
+    parameter tensor; the same update rule."""
+    return torch.optim.Adam(params, lr=lr, fused=True)
+
+
 def mlp(d_in, hidden, d_out, layers=3):
     mods, d = [], d_in
     for _ in range(layers):
@@ -444,7 +456,8 @@ def relabel(data: TaskData, dyn: Dynamics, tae: TAE, policy: Policy, cfg: Config
     if cfg.policy_relabel:
         real = data.sample(rows, cfg.relabel_size)
         z = tae.encode(context_of(real, tae.use_next_obs))               # [T, m]
-        act = policy(obs, z[:, None].expand(-1, obs.shape[1], -1))
+        act = policy(obs, z[:, None].expand(-1, obs.shape[1], -1),
+                     deterministic=cfg.relabel_action == "mean")
     rew, nxt = dyn.predict(obs, act)
     return {"obs": obs, "act": act, "rew": rew, "next_obs": nxt if nxt is not None
             else probe["next_obs"], "src": src, "n_ego": n1, "n_other": n2}
@@ -467,9 +480,9 @@ class GENTLE:
         self.critics = Critics(o, a, m, h).to(device)
         self.critics_t = Critics(o, a, m, h).to(device).requires_grad_(False)
         self.critics_t.load_state_dict(self.critics.state_dict())
-        self.tae_opt = torch.optim.Adam(self.tae.parameters(), lr=cfg.lr)
-        self.policy_opt = torch.optim.Adam(self.policy.parameters(), lr=cfg.lr)
-        self.critic_opt = torch.optim.Adam(self.critics.parameters(), lr=cfg.lr)
+        self.tae_opt = adam(self.tae.parameters(), cfg.lr)
+        self.policy_opt = adam(self.policy.parameters(), cfg.lr)
+        self.critic_opt = adam(self.critics.parameters(), cfg.lr)
         self.steps = 0
 
     # -- encoder interface used by `evaluate` (baselines implement the same two methods) --
@@ -496,14 +509,14 @@ class GENTLE:
     def update(self, rl: dict, ctx_batch: dict, rows) -> dict:
         cfg = self.cfg
         loss_c, z = self.context_loss(ctx_batch, rows)
-        self.tae_opt.zero_grad(set_to_none=True)
-        loss_c.backward()
-        self.tae_opt.step()
         # task representation detached into actor and critics: no RL gradient into the encoder
         z_b = z.detach()[:, None].expand(-1, rl["obs"].shape[1], -1)       # [T, B, m]
         q_loss, q = td3bc_critic_loss(rl, z_b, self.policy_t, self.critics, self.critics_t, cfg)
+        # the two losses share no parameters (z is detached): one backward pass for both
+        self.tae_opt.zero_grad(set_to_none=True)
         self.critic_opt.zero_grad(set_to_none=True)
-        q_loss.backward()
+        (loss_c + q_loss).backward()
+        self.tae_opt.step()
         self.critic_opt.step()
         info = {"context_loss": loss_c.item(), "critic_loss": q_loss.item(),
                 "q": q.mean().item()}
@@ -518,11 +531,14 @@ class GENTLE:
         self.steps += 1
         return info
 
-    def modules(self):
-        return {"tae": self.tae, "policy": self.policy, "policy_t": self.policy_t,
-                "critics": self.critics, "critics_t": self.critics_t,
-                "tae_opt": self.tae_opt, "policy_opt": self.policy_opt,
+    def rl_modules(self):
+        """The TD3+BC meta-policy's state (shared with the baselines)."""
+        return {"policy": self.policy, "policy_t": self.policy_t, "critics": self.critics,
+                "critics_t": self.critics_t, "policy_opt": self.policy_opt,
                 "critic_opt": self.critic_opt}
+
+    def modules(self):
+        return {"tae": self.tae, "tae_opt": self.tae_opt, **self.rl_modules()}
 
     def state_dict(self):
         return {**{k: m.state_dict() for k, m in self.modules().items()}, "steps": self.steps}
@@ -648,10 +664,17 @@ def load_data(cfg: Config, fam, device):
             "norm": (mean.astype(np.float32), std.astype(np.float32)), "train_ids": train_ids}
 
 
+def fingerprint(data: TaskData) -> str:
+    """Short hash of a TaskData's contents (normalised transitions of its tasks): cache files
+    derived from a dataset carry it in their name, so new datasets never meet stale models."""
+    return hashlib.sha1(data.packed.cpu().numpy().tobytes()).hexdigest()[:10]
+
+
 def get_dynamics(cfg: Config, fam, data: TaskData) -> Dynamics:
-    """Dynamics ensembles cached per (family, dataset, seed, train tasks) and reused."""
-    path = Path(cfg.data_dir) / cfg.env / (f"dynamics_{cfg.context_data}_seed{cfg.seed}_"
-                                           f"tasks{len(data.task_ids)}_h{cfg.hidden}.pt")
+    """Dynamics ensembles cached per (family, dataset contents, seed, train tasks) and reused."""
+    path = Path(cfg.data_dir) / cfg.env / (f"dynamics_{cfg.context_data}_{fingerprint(data)}_"
+                                           f"seed{cfg.seed}_tasks{len(data.task_ids)}_"
+                                           f"h{cfg.hidden}_e{cfg.ensemble}.pt")
     T = len(data.task_ids)
     model = Dynamics(T, cfg.ensemble, fam.obs_dim, fam.act_dim, cfg.hidden,
                      fam.hparams["use_next_obs"]).to(data.obs.device)
@@ -714,6 +737,10 @@ def train(cfg: Config, agent_cls=None, _interrupt_at: int | None = None) -> dict
         torch.manual_seed(cfg.seed)
         dyn = get_dynamics(cfg, fam, data["ctx"]) if cfg.relabel else None
     agent = agent_cls(cfg, fam, device)
+    if hasattr(agent, "prepare"):  # baselines: fit what the encoder needs before training
+        with torch.random.fork_rng(devices=[]):  # (e.g. CORRO's negative-sample generator)
+            torch.manual_seed(cfg.seed + 300)
+            agent.prepare(data)
     resolved = dataclasses.asdict(cfg)
     ckpt_path, it, t_train, t_eval, res = out / "ckpt.pt", 0, 0.0, 0.0, None
     if ckpt_path.exists():

@@ -1,0 +1,298 @@
+"""baselines.py: FOCAL, CORRO and BOReL losses on hand-made inputs, end-to-end runs with GENTLE's
+outputs, resume, CLI errors."""
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import baselines
+import envs
+import gentle
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = dict(iterations=4, steps_per_iter=10, eval_every=2, batch=32, context=32, hidden=32,
+            cvae_epochs=2)
+
+
+def setup(tiny_data, algo, **kw):
+    cfg = baselines.resolve(baselines.BaselineConfig(algo=algo, data_dir=str(tiny_data),
+                                                     **{**TINY, **kw}))
+    fam = envs.get_family(cfg.env)
+    data = gentle.load_data(cfg, fam, torch.device("cpu"))
+    agent = baselines.AGENTS[algo](cfg, fam, torch.device("cpu"))
+    return cfg, fam, data, agent
+
+
+# ---------------------------------------------------------------------------------------------
+# FOCAL
+# ---------------------------------------------------------------------------------------------
+def test_focal_loss_matches_definition():
+    z = torch.tensor([[0.0, 0.0], [0.0, 0.0], [1.0, 1.0]])
+    labels = torch.tensor([0, 0, 1])
+    # one same-task pair at D = 0, two cross-task pairs at D = mean((1, 1)^2) = 1
+    want = 10 * (math.sqrt(1e-3) / (1 + 1e-3) + 2 * (1 / 1.1) / (2 + 1e-3))
+    assert baselines.focal_loss(z, labels).item() == pytest.approx(want, rel=1e-6)
+
+
+def test_focal_loss_lower_for_clustered_embeddings():
+    torch.manual_seed(0)
+    centers = torch.rand(5, 4) * 1.6 - 0.8                        # 5 tasks, far apart
+    labels = torch.arange(5).repeat(2)                            # two embeddings per task
+    clustered = centers[labels] + 0.01 * torch.randn(10, 4)
+    mixed = clustered[torch.randperm(10)]                         # same points, labels broken
+    assert baselines.focal_loss(clustered, labels) < baselines.focal_loss(mixed, labels)
+    # repulsion: pulling two tasks' clusters together raises the loss
+    closer = clustered.clone()
+    closer[labels == 1] = clustered[labels == 0] + 0.05
+    assert baselines.focal_loss(closer, labels) > baselines.focal_loss(clustered, labels)
+
+
+def test_focal_meta_batch_has_positive_pairs(tiny_data, monkeypatch):
+    cfg, fam, data, agent = setup(tiny_data, "focal")
+    seen = []
+    loss_fn = baselines.focal_loss
+    monkeypatch.setattr(baselines, "focal_loss",
+                        lambda z, labels, w: seen.append((z, labels)) or loss_fn(z, labels, w))
+    rows = torch.randperm(10)                              # the harness: each task once
+    ctx = data["ctx"].sample(rows, cfg.context)
+    loss, z = agent.context_loss(ctx, rows)
+    zs, labels = seen[0]
+    assert zs.shape == (20, 5) and (torch.bincount(labels, minlength=10) == 2).all()
+    i, j, same = baselines.focal_pairs(labels)
+    assert int(same.sum()) == 10 and int((~same).sum()) == 4 * 45
+    assert (labels[i[same]] == labels[j[same]]).all()
+    assert not torch.allclose(zs[:10], zs[10:])            # the halves are different data
+    # the policy's z is the encoding of the whole context batch
+    torch.testing.assert_close(z, agent.infer_z(gentle.context_of(ctx, False)))
+
+
+# ---------------------------------------------------------------------------------------------
+# CORRO
+# ---------------------------------------------------------------------------------------------
+def anchors(n=8, o=3, a=2):
+    return {"obs": torch.randn(n, o), "act": torch.rand(n, a) * 2 - 1, "rew": torch.randn(n),
+            "next_obs": torch.randn(n, o)}
+
+
+@pytest.mark.parametrize("use_next_obs", [True, False])
+def test_corro_generative_negatives_keep_state_action(use_next_obs):
+    torch.manual_seed(0)
+    anc = anchors()
+    cvae = baselines.CVAE(3, 2, 1 + (3 if use_next_obs else 0), hidden=16, latent=4)
+    neg = baselines.corro_negatives(anc, 16, "generative", use_next_obs, cvae)
+    assert neg["obs"].shape == (8, 16, 3) and neg["rew"].shape == (8, 16)
+    assert torch.equal(neg["obs"], anc["obs"][:, None].expand(-1, 16, -1))
+    assert torch.equal(neg["act"], anc["act"][:, None].expand(-1, 16, -1))
+    assert (neg["rew"] != anc["rew"][:, None]).all()
+    assert (neg["rew"].std(1) > 0).all()                   # u ~ N(0, I): distinct negatives
+    same_next = neg["next_obs"] == anc["next_obs"][:, None]
+    assert (~same_next).all() if use_next_obs else same_next.all()
+    # the generated outcome is the decoder's, for the anchor's own (s, a)
+    torch.manual_seed(1)
+    neg2 = baselines.corro_negatives(anc, 16, "generative", use_next_obs, cvae)
+    torch.manual_seed(1)
+    y = cvae.sample(torch.cat([anc["obs"], anc["act"]], -1), 16)
+    torch.testing.assert_close(neg2["rew"], y[..., 0])
+
+
+def test_corro_reward_randomize_negatives():
+    torch.manual_seed(0)
+    anc = anchors(n=64)
+    neg = baselines.corro_negatives(anc, 100, "reward_randomize", True, reward_std=0.5)
+    for k in ("obs", "act", "next_obs"):
+        assert torch.equal(neg[k], anc[k][:, None].expand(-1, 100, -1))
+    noise = neg["rew"] - anc["rew"][:, None]
+    assert (noise != 0).all() and 0.47 < noise.std().item() < 0.53
+
+
+def test_infonce_matches_definition_and_prefers_the_positive():
+    torch.manual_seed(0)
+    # hand-made: positive = anchor, negatives at cosine 0, 0, -1 -> logits [1, 0, 0, -1] / tau
+    q = torch.tensor([[1.0, 0.0, 0.0]])
+    neg = torch.tensor([[[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [-1.0, 0.0, 0.0]]])
+    want = -math.log(math.exp(2) / (math.exp(2) + 2 + math.exp(-2)))
+    assert baselines.infonce(q, q, neg, 0.5).item() == pytest.approx(want, rel=1e-5)
+    unit = lambda x: torch.nn.functional.normalize(x, dim=-1)  # noqa: E731
+    q, neg, other = unit(torch.randn(32, 5)), unit(torch.randn(32, 16, 5)), unit(torch.randn(32, 5))
+    matched = baselines.infonce(q, unit(q + 0.05 * torch.randn(32, 5)), neg, 0.1)
+    assert matched < baselines.infonce(q, other, neg, 0.1)
+    assert matched < baselines.infonce(q, neg[:, 0], neg, 0.1)   # the positive is a negative
+
+
+def test_corro_cvae_fits_on_training_tasks_only_and_is_cached(tiny_data, tmp_path, monkeypatch):
+    cfg, fam, data, agent = setup(tiny_data, "corro", n_train_tasks=6)
+    seen = []
+    fit = baselines.fit_cvae
+    monkeypatch.setattr(baselines, "fit_cvae",
+                        lambda d, *a: seen.append(d.task_ids) or fit(d, *a))
+    monkeypatch.setattr(agent, "cvae_path", lambda d: tmp_path / f"cvae{len(d.task_ids)}.pt")
+    agent.prepare(data)
+    assert seen == [[0, 1, 2, 3, 4, 5]] and (tmp_path / "cvae6.pt").exists()
+    trained = {k: v.clone() for k, v in agent.cvae.state_dict().items()}
+    # a fresh agent loads the cached model instead of fitting again
+    agent2 = baselines.CORRO(cfg, fam, torch.device("cpu"))
+    monkeypatch.setattr(agent2, "cvae_path", lambda d: tmp_path / f"cvae{len(d.task_ids)}.pt")
+    agent2.prepare(data)
+    assert len(seen) == 1
+    for k, v in agent2.cvae.state_dict().items():
+        torch.testing.assert_close(v, trained[k])
+    assert "cvae" in agent2.state_dict()
+
+
+def test_cvae_fit_lowers_its_loss(tiny_data):
+    cfg, fam, data, agent = setup(tiny_data, "corro", cvae_epochs=10)
+    d = data["ctx"]
+    torch.manual_seed(0)
+    model = baselines.fit_cvae(d, False, cfg)
+    torch.manual_seed(0)
+    fresh = baselines.CVAE(2, 2, 1, cfg.cvae_hidden, cfg.cvae_latent)
+    b = d.sample(torch.arange(10), 200)
+    x, y = torch.cat([b["obs"], b["act"]], -1), b["rew"][..., None]
+    with torch.no_grad():
+        assert model.loss(x, y, 0.2) < 0.5 * fresh.loss(x, y, 0.2)
+
+
+# ---------------------------------------------------------------------------------------------
+# BOReL
+# ---------------------------------------------------------------------------------------------
+def test_gauss_kl():
+    mu, lv = torch.randn(4, 3), torch.randn(4, 3)
+    assert baselines.gauss_kl(mu, lv, mu, lv).abs().max() < 1e-6
+    assert (baselines.gauss_kl(mu, lv, mu + 1, lv) > 0).all()
+    one, zero = torch.ones(1), torch.zeros(1)
+    assert baselines.gauss_kl(one, zero, zero, zero).item() == pytest.approx(0.5)  # N(1,1)||N(0,1)
+    # KL(N(0, e^2) || N(0, 1)) = 0.5 (e^2 - 1 - 2)
+    assert baselines.gauss_kl(zero, 2 * one, zero, zero).item() == pytest.approx(
+        0.5 * (math.exp(2) - 3), rel=1e-6)
+
+
+def toy_batch(T=2, C=16, use_next_obs=False):
+    """Tasks differ in reward (r = +-a0) and, with use_next_obs, in dynamics (s' = s +- a)."""
+    sign = torch.tensor([1.0, -1.0]).repeat(T // 2)[:, None]
+    obs, act = torch.randn(T, C, 2), torch.rand(T, C, 2) * 2 - 1
+    nxt = obs + sign[..., None] * act if use_next_obs else obs + act
+    return {"obs": obs, "act": act, "rew": sign * act[..., 0], "next_obs": nxt}
+
+
+def small_vae(use_next_obs=False):
+    cfg = baselines.BaselineConfig(borel_gru=32, borel_decoder_hidden=32)
+    return baselines.BOReLVAE(2, 2, 5, cfg, use_next_obs)
+
+
+@pytest.mark.parametrize("use_next_obs", [False, True])
+def test_borel_kl_zero_when_posterior_equals_prior(use_next_obs):
+    torch.manual_seed(0)
+    vae = small_vae(use_next_obs)
+    with torch.no_grad():                       # every q_t = N(0, I) = the prior of q_0
+        vae.enc.head.weight.zero_()
+        vae.enc.head.bias.zero_()
+    b = toy_batch(use_next_obs=use_next_obs)
+    loss, z, parts = baselines.borel_elbo(vae.enc, vae.dec, b, use_next_obs, 0.05, 0)
+    assert parts["kl"].item() == 0 and (z == 0).all()
+    assert parts["reward"] > 0 and (parts["state"] > 0) == use_next_obs
+    with torch.no_grad():
+        vae.enc.head.bias[0] = 1.0              # q_t = N(e_1, I) for all t: only KL_0 is > 0
+    parts = baselines.borel_elbo(vae.enc, vae.dec, b, use_next_obs, 0.05, 0)[2]
+    assert parts["kl"].item() == pytest.approx(0.5 / 17)   # KL_0 = 0.5, mean over t = 0..16
+
+
+def test_borel_posteriors_and_elbo_terms():
+    torch.manual_seed(0)
+    vae = small_vae()
+    b = toy_batch(C=16)
+    mu, logvar = vae.enc(gentle.context_of(b, False))
+    assert mu.shape == logvar.shape == (2, 17, 5)
+    torch.testing.assert_close(mu[0, 0], mu[1, 0])          # t = 0: the same prior for all
+    # q_t depends on the first t transitions only
+    b2 = {k: v.clone() for k, v in b.items()}
+    b2["rew"][:, 10:] += 1.0
+    mu2 = vae.enc(gentle.context_of(b2, False))[0]
+    torch.testing.assert_close(mu2[:, :11], mu[:, :11])
+    assert not torch.allclose(mu2[:, 11:], mu[:, 11:])
+    # pairwise decoding equals decoding the concatenation
+    f, z = torch.randn(2, 1, 16, 80), torch.randn(2, 3, 1, 5)
+    cat = torch.cat([f.expand(-1, 3, -1, -1), z.expand(-1, -1, 16, -1)], -1)
+    torch.testing.assert_close(baselines.pairwise_mlp(vae.dec.rew, f, z), vae.dec.rew(cat))
+
+
+@pytest.mark.parametrize("use_next_obs", [False, True])
+def test_borel_reconstruction_falls_on_toy(use_next_obs):
+    torch.manual_seed(0)
+    vae = small_vae(use_next_obs)
+    opt = torch.optim.Adam(vae.parameters(), lr=1e-2)
+    errs = []
+    for _ in range(300):
+        loss, z, parts = baselines.borel_elbo(vae.enc, vae.dec, toy_batch(4, 16, use_next_obs),
+                                              use_next_obs, 0.05, 8)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        errs.append((parts["reward"] + parts["state"]).item())
+    assert np.mean(errs[-15:]) < 0.3 * np.mean(errs[:15])
+    with torch.no_grad():                                   # the final belief tells tasks apart
+        zs = torch.stack([vae.enc(gentle.context_of(toy_batch(4, 16, use_next_obs),
+                                                    use_next_obs))[0][:, -1]
+                          for _ in range(10)])              # [10, 4, m]
+    between = (zs[:, 0::2].mean((0, 1)) - zs[:, 1::2].mean((0, 1))).norm()
+    within = zs[:, 0::2].std((0, 1)).norm()
+    assert between > 2 * within
+
+
+# ---------------------------------------------------------------------------------------------
+# End to end, resume, CLI
+# ---------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("algo", ["focal", "corro", "borel"])
+def test_end_to_end_outputs(tiny_data, tmp_path, monkeypatch, algo):
+    def no_dynamics(*a):
+        raise AssertionError("a baseline must not train or load dynamics models")
+    monkeypatch.setattr(gentle, "get_dynamics", no_dynamics)
+    small = {"borel": dict(borel_gru=32)}.get(algo, {})  # the GRU dominates evaluation time
+    final = baselines.train(baselines.BaselineConfig(algo=algo, data_dir=str(tiny_data),
+                                                     out_dir=str(tmp_path), **TINY, **small))
+    run = tmp_path / f"point_robot/{algo}/default/seed0"
+    for f in ("config.json", "metrics.csv", "final.json", "ckpt.pt", "z_test.npz"):
+        assert (run / f).exists(), f
+    assert final["algo"] == algo and all(np.isfinite(final[k]) for k in gentle.HEADLINE)
+    assert json.loads((run / "final.json").read_text()) == final
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["algo"] == algo and cfg["relabel"] is False
+    rows = (run / "metrics.csv").read_text().strip().splitlines()
+    assert len(rows) == 1 + 2 and "context_loss" in rows[0]
+    z = np.load(run / "z_test.npz")
+    assert z["z"].shape == (10, 400, 5) and list(np.unique(z["task"])) == list(range(10, 20))
+    ck = torch.load(run / "ckpt.pt", weights_only=False)
+    assert "encoder" in ck["agent"] and "tae" not in ck["agent"]
+    assert not hasattr(baselines.AGENTS[algo](baselines.resolve(baselines.BaselineConfig(
+        algo=algo)), envs.get_family("point_robot"), torch.device("cpu")), "tae")
+
+
+def test_resume_equals_uninterrupted(tiny_data, tmp_path):
+    kw = dict(algo="corro", data_dir=str(tiny_data), **TINY)
+    final = baselines.train(baselines.BaselineConfig(out_dir=str(tmp_path / "a"), **kw))
+    cfg_b = baselines.BaselineConfig(out_dir=str(tmp_path / "b"), **kw)
+    with pytest.raises(KeyboardInterrupt):
+        baselines.train(cfg_b, _interrupt_at=30)
+    run_b = tmp_path / "b/point_robot/corro/default/seed0"
+    assert torch.load(run_b / "ckpt.pt", weights_only=False)["iteration"] == 2
+    assert baselines.train(cfg_b) == final
+    strip_times = lambda p: [r.rsplit(",", 2)[0] for r in p.read_text().splitlines()]  # noqa
+    assert strip_times(run_b / "metrics.csv") == strip_times(
+        tmp_path / "a/point_robot/corro/default/seed0/metrics.csv")
+
+
+@pytest.mark.parametrize("args,msg", [
+    (["--algo", "sac"], "--algo 'sac': choose one of focal, corro, borel"),
+    ([], "--algo is required: choose one of focal, corro, borel"),
+    (["--algo", "corro", "--corro-negatives", "gan"], "--corro-negatives 'gan'"),
+    (["--algo", "focal", "--relabel"], "--relabel: the baselines use real context only"),
+])
+def test_cli_errors(args, msg):
+    p = subprocess.run([sys.executable, str(ROOT / "baselines.py"), *args], capture_output=True,
+                       text=True, cwd=ROOT)
+    assert p.returncode == 2 and msg in p.stderr and "Traceback" not in p.stderr, p.stderr
