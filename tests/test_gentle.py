@@ -69,6 +69,14 @@ def test_relabel_actions_come_from_current_policy(tiny_data):
         agent.policy.trunk[-1].bias[:fam.act_dim] += 1.0
     out2 = gentle.relabel(data["ctx"], MeanModel(), agent.tae, agent.policy, cfg)
     assert not torch.allclose(out2["act"], out["act"])
+    # 'mean' (official code) relabels with tanh(mu) exactly; 'sample' (paper) draws from pi
+    with torch.no_grad():
+        agent.policy.trunk[-1].bias[fam.act_dim:] = 0.0               # std 1 again
+    cfg_m = gentle.resolve(gentle.Config(data_dir=str(tiny_data), relabel_action="mean", **TINY))
+    for c, is_mean in ((cfg_m, True), (cfg, False)):
+        o = gentle.relabel(data["ctx"], MeanModel(), agent.tae, agent.policy, c)
+        mu = agent.policy(o["obs"], seen[-1][:, None].expand(-1, 128, -1), deterministic=True)
+        assert torch.allclose(o["act"], mu, atol=1e-6) == is_mean
     # --no-policy-relabel keeps the dataset's own actions
     cfg2 = gentle.resolve(gentle.Config(data_dir=str(tiny_data), policy_relabel=False, **TINY))
     out3 = gentle.relabel(data["ctx"], MeanModel(), agent.tae, agent.policy, cfg2)
@@ -184,6 +192,7 @@ def test_end_to_end_outputs_and_resume(tiny_data, tmp_path):
     (["--env", "cheetah"], "unknown task family 'cheetah'"),
     (["--n-train-tasks", "3"], "allows 4-10"), (["--objective", "mse"], "--objective 'mse'"),
     (["--context-data", "random"], "--context-data 'random'"),
+    (["--relabel-action", "max"], "--relabel-action 'max'"),
 ])
 def test_cli_errors(args, msg):
     p = subprocess.run([sys.executable, str(ROOT / "gentle.py"), *args], capture_output=True,

@@ -1,0 +1,881 @@
+"""Tables and figures of GENTLE (Zhou et al., AAAI 2024, Sec. 5), regenerated from run outputs.
+
+Reads only what gentle.py and baselines.py write, `<root>/<env>/<algo>/<tag>/seed<k>/`
+{config.json, metrics.csv, final.json, z_test.npz} (ckpt.pt is never read), and writes
+
+    paper                                         here (under --out, default: --root)
+    Table 1   given-context and one-shot, all     tables/table1.md
+              families, FOCAL/CORRO/BOReL/GENTLE
+    Table 3   GENTLE variants, one-shot           tables/table3.md
+    Table 4   context data expert/medium/mixed    tables/table4.md
+    Fig. t-SNE (Sec. 5.3)  z from online context  figures/tsne_<env>.png
+              on the test tasks
+    Fig. ratio (Sec. 5.4)  K1:K2 = 1:0 ... 1:15   figures/ratio_<env>.png, tables/ratio.md
+    Fig. tasks (Sec. 5.4)  4-10 training tasks    figures/tasks_<env>.png, tables/tasks.md
+    (learning curves)      return vs gradient     figures/curves_<env>.png
+                           steps, per protocol
+    (inventory)            every run found and    tables/runs.md
+                           why it is (not) counted
+
+Rules (the same for every table and figure):
+  * A run belongs to a cell by its config.json, never by its tag: algorithm, family and the
+    ablation fields (objective, relabel, policy_relabel, ratio, n_train_tasks, context_data;
+    ratio and policy_relabel do not exist without relabeling; the baselines have neither).
+  * Only finished runs of the paper's budget count: iterations x steps_per_iter == --steps
+    (200000, official 500 x 400) and final.json at that many gradient steps. Everything else is
+    listed under "Not counted" with its reason, never averaged in.
+  * Within one family and algorithm, the counted runs must agree on every other setting that
+    changes results (all config fields except seed, tag, device, threads, out_dir, bench,
+    quick, eval_every and the budget split): the setting shared by most runs is kept, runs that
+    differ are not counted and the differing fields are named. One run per configuration and
+    seed (a second, e.g. under another tag, is a duplicate).
+  * A cell is mean ± sample standard deviation (ddof=1) over seeds of final.json's value (the
+    last checkpoint, as in the paper), with n = seeds; `missing` where no run counts.
+    The paper's numbers (PAPER_* below, transcribed from the tex) stand beside ours.
+
+Run: `python plots.py` (read results/, write results/tables and results/figures),
+`python plots.py --collect runs` (copy the small files of finished runs from runs/ into
+results/), `python plots.py --commands table1 [table3 table4 ratio tasks] [--seeds 8]`
+(one training command per run of the grid, for GNU parallel or a SLURM job array).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import shutil
+import sys
+from collections import Counter, defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+import envs
+
+
+# ---------------------------------------------------------------------------------------------
+# Config
+# ---------------------------------------------------------------------------------------------
+@dataclass
+class PlotConfig:
+    root: str = "results"           # run outputs: <root>/<env>/<algo>/<tag>/seed<k>/
+    out: str = ""                   # tables -> <out>/tables, figures -> <out>/figures ("": root)
+    steps: int = 200_000            # the budget a run must have to count (official 500 x 400)
+    tsne_seed: int = 0              # the seed whose z_test.npz is drawn (else the lowest one)
+    tsne_per_task: int = 400        # z vectors per test task (Sec. 5.3: 400)
+    tsne_perplexity: float = 30.0   # sklearn's default; capped below the number of points
+    commands: list = field(default_factory=list)  # grids to print commands for (GRIDS)
+    seeds: str = "8"                # --commands: N (seeds 0..N-1) or a list such as 0-3,7
+    envs: str = ""                  # --commands: comma list of families ("": the grid's own)
+    run_args: str = ""              # --commands: appended to every command, e.g. --device cuda
+    collect: str = ""               # copy finished runs' small files from here into root
+
+
+def parse_args(argv=None) -> PlotConfig:
+    d = PlotConfig()
+    p = argparse.ArgumentParser(description="GENTLE tables and figures from run outputs.",
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--root", default=d.root, help="folder of run outputs")
+    p.add_argument("--out", default=d.out, help="output folder (default: --root)")
+    p.add_argument("--steps", type=int, default=d.steps, help="gradient steps a run needs to count")
+    p.add_argument("--tsne-seed", type=int, default=d.tsne_seed, help="seed of the run drawn")
+    p.add_argument("--tsne-per-task", type=int, default=d.tsne_per_task,
+                   help="z vectors per test task (paper: 400; fewer is faster)")
+    p.add_argument("--tsne-perplexity", type=float, default=d.tsne_perplexity)
+    p.add_argument("--commands", nargs="+", default=[], metavar="GRID",
+                   help=f"print one command per run of these grids: {', '.join(GRIDS)}, all")
+    p.add_argument("--seeds", default=d.seeds, help="N (seeds 0..N-1) or a list like 0-3,7")
+    p.add_argument("--envs", default=d.envs, help="comma list of families for --commands")
+    p.add_argument("--run-args", default=d.run_args, help="appended to every printed command")
+    p.add_argument("--collect", default=d.collect, metavar="SRC",
+                   help="copy config/metrics/final/z_test of finished runs from SRC into --root")
+    cfg = PlotConfig(**{k.replace("-", "_"): v for k, v in vars(p.parse_args(argv)).items()})
+    bad = [g for g in cfg.commands if g not in (*GRIDS, "all")]
+    if bad:
+        p.error(f"--commands {' '.join(bad)}: unknown grid; choose from {', '.join(GRIDS)}, all")
+    try:
+        parse_seeds(cfg.seeds)
+    except ValueError as e:
+        p.error(str(e))
+    unknown = [e for e in filter(None, cfg.envs.split(",")) if e not in FAMILIES]
+    if unknown:
+        p.error(f"--envs {','.join(unknown)}: unknown family; choose from {', '.join(FAMILIES)}")
+    if not cfg.commands:
+        if cfg.collect and not Path(cfg.collect).is_dir():
+            p.error(f"--collect {cfg.collect}: no such folder")
+        if not cfg.collect and not Path(cfg.root).is_dir():
+            p.error(f"--root {cfg.root}: no such folder (run outputs are expected there; "
+                    f"copy finished runs with --collect runs, or pass --root runs)")
+    if min(cfg.steps, cfg.tsne_per_task) <= 0 or cfg.tsne_perplexity <= 0:
+        p.error("--steps, --tsne-per-task and --tsne-perplexity must be positive")
+    return cfg
+
+
+def parse_seeds(text: str) -> list[int]:
+    """'8' -> 0..7; '0-3,7' -> 0, 1, 2, 3, 7."""
+    t = text.strip()
+    try:
+        if t.isdigit():
+            seeds = list(range(int(t)))
+        else:
+            seeds = []
+            for part in filter(None, t.split(",")):
+                a, _, b = part.partition("-")
+                seeds += list(range(int(a), int(b or a) + 1))
+    except ValueError:
+        seeds = []
+    if not seeds:
+        raise ValueError(f"--seeds {text!r}: expected a count such as 8 or a list such as 0-3,7")
+    return list(dict.fromkeys(seeds))
+
+
+# ---------------------------------------------------------------------------------------------
+# The paper's numbers (mean, std over 8 seeds), transcribed from gentle_aaai24.tex
+# ---------------------------------------------------------------------------------------------
+# Table 1 (label sec5.2:baselines); top: given-context, bottom: one-shot. Columns in this order:
+PAPER_TABLE1_COLUMNS = ("focal", "corro", "borel", "gentle")
+PAPER_TABLE1 = {
+    ("given_context", "train"): {
+        "point_robot": ((-10.04, 3.68), (-5.76, 1.02), (-15.38, 3.37), (-6.46, 1.57)),
+        "ant_dir": ((490.21, 73.80), (-2.48, 14.30), (70.32, 48.77), (570.20, 60.81)),
+        "cheetah_vel": ((-221.97, 44.04), (-384.03, 28.34), (-257.82, 23.87), (-210.77, 42.32)),
+        "cheetah_dir": ((1449.08, 182.48), (1350.09, 124.88), (770.86, 25.98), (1559.95, 33.89)),
+        "hopper_params": ((343.82, 27.83), (154.62, 23.86), (185.33, 36.91), (354.58, 35.77)),
+        "walker_params": ((578.42, 53.58), (295.91, 34.11), (213.21, 45.96), (627.77, 41.10)),
+    },
+    ("given_context", "test"): {
+        "point_robot": ((-13.94, 2.66), (-11.38, 0.67), (-16.33, 2.74), (-9.71, 1.31)),
+        "ant_dir": ((451.63, 80.82), (20.70, 17.28), (87.57, 38.90), (501.67, 98.49)),
+        "cheetah_vel": ((-342.14, 66.90), (-552.49, 34.44), (-451.63, 29.05), (-362.83, 46.08)),
+        "hopper_params": ((224.56, 48.78), (125.75, 39.81), (149.74, 14.44), (251.60, 14.81)),
+        "walker_params": ((277.71, 40.32), (245.75, 19.05), (175.24, 25.14), (335.59, 51.55)),
+    },
+    ("one_shot", "train"): {
+        "point_robot": ((-17.44, 3.77), (-15.12, 1.68), (-21.64, 6.23), (-13.50, 3.26)),
+        "ant_dir": ((188.25, 54.58), (5.68, 30.59), (96.71, 17.34), (596.06, 78.20)),
+        "cheetah_vel": ((-301.06, 32.43), (-450.85, 23.98), (-278.21, 27.74), (-278.95, 71.80)),
+        "cheetah_dir": ((75.28, 108.24), (1099.45, 546.08), (764.59, 12.80), (1525.66, 70.05)),
+        "hopper_params": ((192.08, 45.43), (129.44, 22.15), (44.95, 16.24), (234.63, 24.74)),
+        "walker_params": ((294.75, 34.19), (279.76, 52.59), (207.87, 47.08), (356.70, 40.32)),
+    },
+    ("one_shot", "test"): {
+        "point_robot": ((-18.39, 3.47), (-17.16, 1.56), (-20.37, 2.05), (-17.02, 2.60)),
+        "ant_dir": ((103.20, 56.39), (16.44, 21.47), (63.08, 33.67), (464.11, 95.74)),
+        "cheetah_vel": ((-377.62, 86.74), (-616.02, 31.93), (-466.94, 39.26), (-369.93, 64.77)),
+        "hopper_params": ((194.61, 65.53), (135.77, 21.46), (53.58, 21.00), (221.35, 27.32)),
+        "walker_params": ((244.03, 31.35), (217.82, 38.90), (174.85, 20.93), (300.66, 48.78)),
+    },
+}
+# Table 3 (label sec5.3:ablation), one-shot. Columns: GENTLE-Contrastive, GENTLE w/o Relabel,
+# GENTLE w/o PolicyRelabel, GENTLE.
+PAPER_TABLE3_COLUMNS = ("contrastive", "no_relabel", "no_policy_relabel", "gentle")
+PAPER_TABLE3 = {
+    "train": {
+        "point_robot": ((-18.50, 3.20), (-12.80, 0.98), (-16.91, 3.59), (-13.50, 3.26)),
+        "ant_dir": ((509.20, 106.19), (206.56, 78.00), (437.68, 91.65), (596.06, 78.20)),
+        "cheetah_vel": ((-263.57, 39.01), (-367.84, 51.50), (-304.29, 60.17), (-278.95, 71.80)),
+        "cheetah_dir": ((1465.21, 141.88), (91.33, 726.57), (1512.32, 89.38), (1525.66, 70.05)),
+        "hopper_params": ((199.94, 34.45), (164.95, 51.91), (200.13, 35.19), (234.63, 24.74)),
+        "walker_params": ((284.66, 53.11), (329.40, 46.80), (336.03, 50.99), (356.70, 40.32)),
+    },
+    "test": {
+        "point_robot": ((-19.21, 1.47), (-15.51, 1.36), (-17.71, 3.32), (-17.02, 2.60)),
+        "ant_dir": ((376.37, 110.18), (125.99, 61.42), (356.20, 75.99), (464.11, 95.74)),
+        "cheetah_vel": ((-415.44, 45.16), (-439.77, 63.57), (-448.27, 76.54), (-369.93, 64.77)),
+        "hopper_params": ((199.78, 31.75), (144.22, 56.86), (188.71, 29.90), (221.35, 27.32)),
+        "walker_params": ((232.79, 36.21), (279.40, 66.80), (292.05, 61.89), (300.66, 48.78)),
+    },
+}
+# Table 4 (label table:diversity), Ant-Dir, one-shot. Columns: Expert, Medium, Mixed.
+PAPER_TABLE4_COLUMNS = ("expert", "medium", "mixed")
+PAPER_TABLE4 = {
+    "ant_dir": {
+        ("focal", "train"): ((188.25, 54.58), (235.69, 97.81), (353.43, 68.28)),
+        ("focal", "test"): ((103.20, 56.39), (124.58, 58.95), (213.48, 81.40)),
+        ("gentle", "train"): ((596.06, 78.20), (507.32, 50.18), (571.41, 97.11)),
+        ("gentle", "test"): ((464.11, 95.74), (475.11, 85.40), (481.10, 80.07)),
+    },
+}
+PAPER_NAMES = {"point_robot": "Point-Robot", "ant_dir": "Ant-Dir", "cheetah_vel": "Cheetah-Vel",
+               "cheetah_dir": "Cheetah-Dir", "hopper_params": "Hopper-Params",
+               "walker_params": "Walker-Params"}
+
+
+def paper_value(table: dict, columns: tuple, row_key, column) -> tuple | None:
+    row = table.get(row_key)
+    return None if row is None else row[columns.index(column)]
+
+
+# ---------------------------------------------------------------------------------------------
+# The grid: which runs make which cell (shared by the tables, the figures and --commands)
+# ---------------------------------------------------------------------------------------------
+FAMILIES = list(envs.FAMILIES)               # paper order: point_robot ... walker_params
+METHODS = ("focal", "corro", "borel", "gentle")  # Table 1 column order
+METHOD_NAMES = {"focal": "FOCAL", "corro": "CORRO", "borel": "BOReL", "gentle": "GENTLE"}
+ABLATION_ENV = "ant_dir"                     # the paper's family for Table 4 and both figures
+ABLATION_PROTOCOL = "one_shot"               # Table 3, Table 4 and the ablations: one-shot
+RATIOS = ("1:0", "1:1", "1:3", "1:6", "1:9", "1:12", "1:15")  # Sec. 5.4, "sampling ratio"
+TASK_COUNTS = tuple(range(4, 11))            # Sec. 5.4, "training tasks" 4-10
+CONTEXT_KINDS = ("expert", "medium", "mixed")
+SPLITS = ("train", "test")
+PROTOCOLS = ("given_context", "one_shot")
+PROTOCOL_NAMES = {"given_context": "given-context", "one_shot": "one-shot"}
+MISSING = "missing"
+
+
+def family_defaults(env: str) -> dict:
+    """The ablation fields' defaults, as gentle.resolve fills them from envs.py."""
+    fam = envs.FAMILIES[env]
+    return {"objective": "recon", "relabel": True, "policy_relabel": True,
+            "ratio": f"1:{fam.hparams['n_aug_neg_tasks']}", "n_train_tasks": len(fam.train_ids),
+            "context_data": "expert"}
+
+
+def has_test_split(env: str) -> bool:
+    fam = envs.FAMILIES[env]
+    return set(fam.train_ids) != set(fam.test_ids)  # cheetah_dir: train = test = {0, 1}
+
+
+def norm_ratio(r) -> str:
+    k1, _, k2 = str(r).partition(":")
+    return f"{int(k1)}:{int(k2)}"
+
+
+def cell_key(env: str, algo: str, **fields) -> tuple:
+    """What decides a run's cell: family, algorithm and the ablation fields that apply to it
+    (paper defaults filled in; ratio and policy_relabel only with relabeling, GENTLE only)."""
+    f = {**family_defaults(env), **{k: v for k, v in fields.items() if v is not None}}
+    key = {"env": env, "algo": algo, "n_train_tasks": int(f["n_train_tasks"]),
+           "context_data": f["context_data"]}
+    if algo == "gentle":
+        key.update(objective=f["objective"], relabel=bool(f["relabel"]))
+        if f["relabel"]:
+            key.update(policy_relabel=bool(f["policy_relabel"]), ratio=norm_ratio(f["ratio"]))
+    return tuple(sorted(key.items()))
+
+
+KEY_FIELDS = ("env", "algo", "objective", "relabel", "policy_relabel", "ratio", "n_train_tasks",
+              "context_data")
+# Fields that do not change a run's result (or are checked on their own: the budget).
+RUN_FIELDS = ("seed", "tag", "device", "out_dir", "threads", "bench", "quick", "eval_every",
+              "iterations", "steps_per_iter")
+
+
+def run_cell_key(cfg: dict) -> tuple:
+    """A config.json's cell key ("" or 0 in a field means the family default, as in gentle.py)."""
+    fields = {k: cfg.get(k) for k in KEY_FIELDS[2:]}
+    return cell_key(cfg["env"], cfg.get("algo") or "gentle",
+                    **{k: None if v in ("", 0) and not isinstance(v, bool) else v
+                       for k, v in fields.items()})
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One column of a grid: an algorithm and its ablation fields away from the defaults."""
+    algo: str
+    fields: tuple = ()              # sorted (field, value) pairs
+
+    def key(self, env: str) -> tuple:
+        return cell_key(env, self.algo, **dict(self.fields))
+
+    def command(self, env: str, seed: int) -> str:
+        """The training command; the tag names the configuration (not the table), so a run
+        shared by several tables is one command and one run directory."""
+        over = {k: v for k, v in self.fields if family_defaults(env)[k] != v}
+        flags, tag = [], []
+        for k, v in sorted(over.items()):
+            if isinstance(v, bool):
+                flags.append(f"--{'' if v else 'no-'}{k.replace('_', '-')}")
+                tag.append(("" if v else "no_") + k)
+            else:
+                flags.append(f"--{k.replace('_', '-')} {v}")
+                tag.append({"objective": "", "ratio": "ratio", "n_train_tasks": "tasks",
+                            "context_data": "ctx_"}[k] + str(v).replace(":", "-"))
+        script = "gentle.py" if self.algo == "gentle" else f"baselines.py --algo {self.algo}"
+        return " ".join([f"python {script} --env {env} --seed {seed}", *flags,
+                         f"--tag {'_'.join(tag) or 'paper'}"])
+
+
+def V(algo: str, **fields) -> Variant:
+    return Variant(algo, tuple(sorted(fields.items())))
+
+
+TABLE3_VARIANTS = {  # Table 3 columns -> config fields (Sec. 5.4, "Ablation on components")
+    "contrastive": V("gentle", objective="contrastive"),      # FOCAL-style TAE objective
+    "no_relabel": V("gentle", relabel=False),                 # TAE on the offline data only
+    "no_policy_relabel": V("gentle", policy_relabel=False),   # relabel with dataset actions
+    "gentle": V("gentle"),
+}
+TABLE3_NAMES = {"contrastive": "GENTLE-Contrastive", "no_relabel": "GENTLE w/o Relabel",
+                "no_policy_relabel": "GENTLE w/o PolicyRelabel", "gentle": "GENTLE"}
+
+# grid name -> (families it runs on by default, its variants for one family)
+GRIDS = {
+    "table1": (FAMILIES, lambda env: [V(a) for a in METHODS]),
+    "table3": (FAMILIES, lambda env: list(TABLE3_VARIANTS.values())),
+    "table4": ([ABLATION_ENV], lambda env: [V(a, context_data=k) for a in ("focal", "gentle")
+                                            for k in CONTEXT_KINDS]),
+    "ratio": ([ABLATION_ENV], lambda env: [V("gentle", ratio=r) for r in RATIOS]),
+    "tasks": ([ABLATION_ENV], lambda env: [V("gentle", n_train_tasks=n) for n in TASK_COUNTS]),
+}
+
+
+# ---------------------------------------------------------------------------------------------
+# Reading runs
+# ---------------------------------------------------------------------------------------------
+@dataclass
+class Run:
+    path: Path
+    config: dict | None = None
+    final: dict | None = None
+    metrics: list = field(default_factory=list)  # metrics.csv rows as floats
+    key: tuple | None = None                     # cell key (None: config unusable)
+    reason: str | None = None                    # why it is not counted (None: counted)
+
+    @property
+    def seed(self) -> int:
+        return int(self.config["seed"])
+
+    @property
+    def env_algo(self) -> str:
+        return f"{self.config['env']}/{self.config.get('algo') or 'gentle'}"
+
+    def settings(self) -> dict:
+        """Every result-changing field that is not part of the cell key."""
+        return {k: v for k, v in self.config.items() if k not in KEY_FIELDS + RUN_FIELDS}
+
+
+def load_runs(root: Path) -> list[Run]:
+    runs = []
+    for cfg_path in sorted(root.rglob("config.json")):
+        d = cfg_path.parent
+        run = Run(d.relative_to(root))
+        try:
+            run.config = json.loads(cfg_path.read_text())
+            if (d / "final.json").exists():
+                run.final = json.loads((d / "final.json").read_text())
+            if (d / "metrics.csv").exists():
+                with open(d / "metrics.csv", newline="") as f:
+                    run.metrics = [numeric(r) for r in csv.DictReader(f)]
+            if run.config.get("env") not in FAMILIES:
+                run.reason = f"unknown family {run.config.get('env')!r}"
+            else:
+                run.key = run_cell_key(run.config)
+                run.seed  # noqa: B018  (raises without a seed)
+        except (ValueError, KeyError, TypeError, AttributeError) as e:
+            run.reason = run.reason or f"unreadable: {type(e).__name__}: {e}"
+        runs.append(run)
+    return runs
+
+
+def numeric(row: dict) -> dict:
+    out = {}
+    for k, v in row.items():
+        try:
+            out[k] = float(v)
+        except (TypeError, ValueError):
+            pass  # a non-numeric column is not plotted
+    return out
+
+
+def budget_problem(run: Run, steps: int) -> str | None:
+    c = run.config
+    budget = int(c.get("iterations", 0)) * int(c.get("steps_per_iter", 0))
+    if budget != steps:
+        return (f"budget {budget} gradient steps ({c.get('iterations')} x "
+                f"{c.get('steps_per_iter')}), not {steps}")
+    if run.final is None:
+        done = int(run.metrics[-1]["grad_steps"]) if run.metrics else 0
+        return f"unfinished: no final.json ({done} of {budget} steps evaluated)"
+    if int(run.final.get("grad_steps", -1)) != steps:
+        return f"final.json at {run.final.get('grad_steps')} gradient steps, not {steps}"
+    return None
+
+
+def classify(runs: list[Run], steps: int) -> dict[tuple, list[Run]]:
+    """Set run.reason for every run that does not count; cell key -> counted runs."""
+    for r in runs:
+        if r.reason is None:
+            r.reason = budget_problem(r, steps)
+    groups = defaultdict(list)  # (env, algo) -> full, finished runs
+    for r in runs:
+        if r.reason is None:
+            groups[r.env_algo].append(r)
+    for name, group in groups.items():
+        sigs = [json.dumps(r.settings(), sort_keys=True) for r in group]
+        ref = Counter(sigs).most_common(1)[0][0]  # ties: the first in path order
+        ref_settings = json.loads(ref)
+        for r, s in zip(group, sigs):
+            if s != ref:
+                mine = r.settings()
+                diff = [f"{k}={mine.get(k, 'absent')!r} (others: {ref_settings.get(k, 'absent')!r})"
+                        for k in sorted(set(mine) | set(ref_settings))
+                        if mine.get(k, "absent") != ref_settings.get(k, "absent")]
+                r.reason = f"settings differ from the other {name} runs: " + ", ".join(diff)
+    cells, first = defaultdict(list), {}
+    for r in runs:
+        if r.reason is None:
+            if (r.key, r.seed) in first:
+                r.reason = f"duplicate: same configuration and seed as {first[r.key, r.seed]}"
+            else:
+                first[r.key, r.seed] = r.path
+                cells[r.key].append(r)
+    return cells
+
+
+# ---------------------------------------------------------------------------------------------
+# Statistics and cell text
+# ---------------------------------------------------------------------------------------------
+def mean_std(values) -> tuple[float, float]:
+    """Mean and sample standard deviation (ddof=1; nan for a single seed)."""
+    v = np.asarray(values, dtype=float)
+    return float(v.mean()), float(v.std(ddof=1)) if len(v) > 1 else math.nan
+
+
+def cell_text(runs: list[Run], metric: str) -> str:
+    values = [r.final[metric] for r in runs]
+    if not values:
+        return MISSING
+    m, s = mean_std(values)
+    return f"{m:.2f} ± {s:.2f} (n={len(values)})" if len(values) > 1 else f"{m:.2f} (n=1)"
+
+
+def paper_text(ms: tuple | None) -> str:
+    return "n/a" if ms is None else f"{ms[0]:.2f} ± {ms[1]:.2f}"
+
+
+# ---------------------------------------------------------------------------------------------
+# Tables
+# ---------------------------------------------------------------------------------------------
+def md_table(header: list, rows: list) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    return "\n".join(lines + ["| " + " | ".join(map(str, r)) + " |" for r in rows])
+
+
+def caption(steps: int, paper: str) -> str:
+    return (f"Return of the last checkpoint (final.json): mean ± sample standard deviation "
+            f"(ddof=1) over seeds, n = number of seeds. Counted: finished runs of exactly "
+            f"{steps} gradient steps, one per seed, with the settings shared by the other runs "
+            f"of their family and algorithm (tables/runs.md); `{MISSING}` = no such run. "
+            f"\"paper\" = {paper} (8 seeds; n/a: not reported there).")
+
+
+def not_counted(runs: list[Run], keys: set) -> str:
+    rows = [(f"`{r.path}`", r.reason) for r in runs if r.reason and r.key in keys]
+    if not rows:
+        return "Not counted: none."
+    return "Not counted (runs of these cells left out, with the reason):\n\n" + md_table(
+        ["run", "reason"], rows)
+
+
+def split_rows(envs_: list):
+    """(env, split) rows in the paper's order: all train rows, then test rows."""
+    return [(e, s) for s in SPLITS for e in envs_ if s == "train" or has_test_split(e)]
+
+
+def table1(cells, runs, steps) -> str:
+    out = ["# Table 1: FOCAL, CORRO, BOReL and GENTLE on all families", "",
+           caption(steps, "the paper's Table 1") + " Cheetah-Dir has no separate test tasks "
+           "(train = test = {0, 1}), so it has a train row only, as in the paper."]
+    keys = set()
+    for protocol in PROTOCOLS:
+        header = ["Environment", "Task set"]
+        for a in METHODS:
+            header += [METHOD_NAMES[a], "paper"]
+        rows = []
+        for env, split in split_rows(FAMILIES):
+            row = [PAPER_NAMES.get(env, env), split.capitalize()]
+            for a in METHODS:
+                key = V(a).key(env)
+                keys.add(key)
+                row += [cell_text(cells.get(key, []), f"{protocol}_{split}"),
+                        paper_text(paper_value(PAPER_TABLE1[protocol, split],
+                                               PAPER_TABLE1_COLUMNS, env, a))]
+            rows.append(row)
+        pos = "top" if protocol == "given_context" else "bottom"
+        out += ["", f"## {PROTOCOL_NAMES[protocol].capitalize()} (paper Table 1, {pos})", "",
+                md_table(header, rows)]
+    return "\n".join(out + ["", not_counted(runs, keys), ""])
+
+
+def table3(cells, runs, steps) -> str:
+    header = ["Environment", "Task set"]
+    for v in TABLE3_VARIANTS:
+        header += [TABLE3_NAMES[v], "paper"]
+    rows, keys = [], set()
+    for env, split in split_rows(FAMILIES):
+        row = [PAPER_NAMES.get(env, env), split.capitalize()]
+        for name, v in TABLE3_VARIANTS.items():
+            keys.add(v.key(env))
+            row += [cell_text(cells.get(v.key(env), []), f"{ABLATION_PROTOCOL}_{split}"),
+                    paper_text(paper_value(PAPER_TABLE3[split], PAPER_TABLE3_COLUMNS, env, name))]
+        rows.append(row)
+    return "\n".join([
+        "# Table 3: GENTLE variants, one-shot protocol", "",
+        caption(steps, "the paper's Table 3") + " Config fields: GENTLE-Contrastive = "
+        "`objective: contrastive`; w/o Relabel = `relabel: false`; w/o PolicyRelabel = "
+        "`policy_relabel: false`; GENTLE = the defaults (the same runs as Table 1's GENTLE).",
+        "", md_table(header, rows), "", not_counted(runs, keys), ""])
+
+
+def ablation_envs(cells, variants_of) -> list:
+    """The paper's ablation family, then every other family with a counted run that differs
+    from the defaults in this ablation."""
+    default = lambda e: {V("gentle").key(e), V("focal").key(e)}  # noqa: E731
+    return [ABLATION_ENV] + [e for e in FAMILIES if e != ABLATION_ENV and any(
+        cells.get(v.key(e)) for v in variants_of(e) if v.key(e) not in default(e))]
+
+
+def table4(cells, runs, steps) -> str:
+    out = ["# Table 4: context data of the encoder (expert / medium / mixed), one-shot", "",
+           caption(steps, "the paper's Table 4 (Ant-Dir only)") + " `context_data` sets the "
+           "encoder's data only; the policy always learns from the expert data. Expert = the "
+           "same runs as Table 1."]
+    keys = set()
+    for env in ablation_envs(cells, GRIDS["table4"][1]):
+        header = ["Algorithm", "Task set"]
+        for k in CONTEXT_KINDS:
+            header += [k.capitalize(), "paper"]
+        rows = []
+        for a in ("focal", "gentle"):
+            for split in SPLITS:
+                row = [METHOD_NAMES[a], split.capitalize()]
+                for k in CONTEXT_KINDS:
+                    key = V(a, context_data=k).key(env)
+                    keys.add(key)
+                    row += [cell_text(cells.get(key, []), f"{ABLATION_PROTOCOL}_{split}"),
+                            paper_text(paper_value(PAPER_TABLE4.get(env, {}),
+                                                   PAPER_TABLE4_COLUMNS, (a, split), k))]
+                rows.append(row)
+        out += ["", f"## {PAPER_NAMES.get(env, env)}", "", md_table(header, rows)]
+    return "\n".join(out + ["", not_counted(runs, keys), ""])
+
+
+def ablation_table(cells, runs, steps, grid: str, title: str, label: str) -> str:
+    """The final values behind the ratio / training-tasks figures (the paper has no table)."""
+    out = [f"# {title}, one-shot protocol (the numbers behind figures/{grid}_<env>.png)", "",
+           caption(steps, "no numbers: the paper shows this ablation as a figure only")]
+    keys = set()
+    for env in ablation_envs(cells, GRIDS[grid][1]):
+        rows = []
+        for v in GRIDS[grid][1](env):
+            keys.add(v.key(env))
+            rows.append([str(dict(v.fields)[label])] + [
+                cell_text(cells.get(v.key(env), []), f"{ABLATION_PROTOCOL}_{s}") for s in SPLITS])
+        out += ["", f"## {PAPER_NAMES.get(env, env)}", "",
+                md_table([label, "Train", "Test"], rows)]
+    return "\n".join(out + ["", not_counted(runs, keys), ""])
+
+
+def runs_table(runs: list[Run], steps: int) -> str:
+    member = defaultdict(list)  # cell key -> grids that use it
+    for grid, (fams, variants_of) in GRIDS.items():
+        for env in FAMILIES:
+            for v in variants_of(env):
+                member[v.key(env)].append(grid)
+    rows = []
+    for r in runs:
+        grids = sorted(set(member.get(r.key, []))) if r.reason is None else []
+        status = r.reason or (f"counted: {', '.join(grids)}" if grids else "counted: no table")
+        steps_done = r.final.get("grad_steps") if r.final else \
+            (int(r.metrics[-1]["grad_steps"]) if r.metrics else 0)
+        rows.append([f"`{r.path}`", r.config.get("env", "?") if r.config else "?",
+                     (r.config.get("algo") or "gentle") if r.config else "?",
+                     r.config.get("seed", "?") if r.config else "?", steps_done, status])
+    return "\n".join([f"# Every run found ({len(runs)})", "",
+                      f"Counted: finished, {steps} gradient steps, the settings of the other runs "
+                      f"of its family and algorithm, one per configuration and seed.", "",
+                      md_table(["run", "env", "algo", "seed", "steps", "status"], rows), ""])
+
+
+# ---------------------------------------------------------------------------------------------
+# Figures
+# ---------------------------------------------------------------------------------------------
+def pyplot():
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def curve(runs: list[Run], metric: str):
+    """Mean and sample std over seeds at the gradient steps every run evaluated."""
+    rows = [{int(m["grad_steps"]): m[metric] for m in r.metrics if metric in m} for r in runs]
+    rows = [r for r in rows if r]
+    if not rows:
+        return None
+    steps = sorted(set.intersection(*(set(r) for r in rows)))
+    v = np.array([[r[s] for s in steps] for r in rows])
+    std = v.std(0, ddof=1) if len(v) > 1 else np.zeros(len(steps))
+    return np.array(steps), v.mean(0), std
+
+
+BAND = "mean ± sample std (ddof=1) over seeds; counted runs only"
+
+
+def plot_band(ax, c, label, **kw):
+    x, m, s = c
+    line, = ax.plot(x, m, label=label, **kw)
+    ax.fill_between(x, m - s, m + s, color=line.get_color(), alpha=0.2, linewidth=0)
+
+
+def save(fig, path: Path, written: list):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120, bbox_inches="tight")
+    pyplot().close(fig)
+    written.append(path)
+
+
+def fig_curves(cells, env: str, path: Path, written: list):
+    """Learning curves of the Table 1 methods: protocols in rows, train/test in columns."""
+    splits = SPLITS if has_test_split(env) else ("train",)
+    plt = pyplot()
+    fig, axes = plt.subplots(2, len(splits), figsize=(5 * len(splits), 7), squeeze=False,
+                             layout="constrained")
+    for i, protocol in enumerate(PROTOCOLS):
+        for j, split in enumerate(splits):
+            ax, absent = axes[i, j], []
+            for a in METHODS:
+                runs = cells.get(V(a).key(env), [])
+                c = curve(runs, f"{protocol}_{split}") if runs else None
+                if c is None:
+                    absent.append(METHOD_NAMES[a])
+                else:
+                    plot_band(ax, c, f"{METHOD_NAMES[a]} (n={len(runs)})")
+            ax.set_title(f"{PAPER_NAMES.get(env, env)}, {PROTOCOL_NAMES[protocol]}, {split}")
+            ax.set_xlabel("gradient steps")
+            ax.set_ylabel("return")
+            if absent:
+                ax.text(0.02, 0.02, f"{MISSING}: {', '.join(absent)}", transform=ax.transAxes,
+                        fontsize=8, color="gray")
+            if ax.lines:
+                ax.legend(fontsize=8)
+    fig.suptitle(BAND)
+    save(fig, path, written)
+
+
+def tsne_2d(z: np.ndarray, perplexity: float, seed: int = 0) -> np.ndarray:
+    """scikit-learn's t-SNE (imported here: only this figure needs scikit-learn)."""
+    from sklearn.manifold import TSNE
+    perplexity = min(perplexity, (len(z) - 1) / 3)  # sklearn needs perplexity < n_samples
+    return TSNE(n_components=2, perplexity=perplexity, init="pca",
+                random_state=seed).fit_transform(z.astype(np.float64))
+
+
+def fig_tsne(cells, env: str, cfg: PlotConfig, root: Path, path: Path, written: list):
+    """Sec. 5.3: z of each test task from online context, one panel per method."""
+    plt = pyplot()
+    fig, axes = plt.subplots(1, len(METHODS), figsize=(4 * len(METHODS), 4), squeeze=False,
+                             layout="constrained")
+    for ax, a in zip(axes[0], METHODS):
+        runs = [r for r in cells.get(V(a).key(env), []) if (root / r.path / "z_test.npz").exists()]
+        ax.set_xticks([])
+        ax.set_yticks([])
+        if not runs:
+            ax.set_title(METHOD_NAMES[a])
+            ax.text(0.5, 0.5, MISSING, ha="center", va="center", transform=ax.transAxes)
+            continue
+        run = next((r for r in runs if r.seed == cfg.tsne_seed), min(runs, key=lambda r: r.seed))
+        with np.load(root / run.path / "z_test.npz") as f:
+            z, task = f["z"], f["task"]
+        n = min(cfg.tsne_per_task, z.shape[1])                    # z [T, 400, latent]
+        task = task.reshape(z.shape[0], -1)[:, :n].reshape(-1)    # [T * n]
+        z = z[:, :n].reshape(-1, z.shape[-1])                     # [T * n, latent]
+        xy = tsne_2d(z, cfg.tsne_perplexity, seed=0)
+        for i, t in enumerate(np.unique(task)):
+            pts = xy[task == t]
+            ax.scatter(pts[:, 0], pts[:, 1], s=3, color=plt.cm.tab20(i % 20), label=str(t))
+        ax.set_title(f"{METHOD_NAMES[a]} (seed {run.seed})")
+    drawn = [ax for ax in axes[0] if ax.collections]
+    if drawn:
+        drawn[-1].legend(title="task", fontsize=6, markerscale=3, loc="center left",
+                         bbox_to_anchor=(1.0, 0.5))
+    fig.suptitle(f"t-SNE of task representations, {PAPER_NAMES.get(env, env)} test tasks")
+    save(fig, path, written)
+
+
+def fig_ratio(cells, env: str, path: Path, written: list):
+    """Sec. 5.4: one-shot return curves of GENTLE for each K1:K2, train and test tasks."""
+    plt = pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4), squeeze=False, layout="constrained")
+    for ax, split in zip(axes[0], SPLITS):
+        absent = []
+        for i, v in enumerate(GRIDS["ratio"][1](env)):
+            runs = cells.get(v.key(env), [])
+            c = curve(runs, f"{ABLATION_PROTOCOL}_{split}") if runs else None
+            r = dict(v.fields)["ratio"]
+            if c is None:
+                absent.append(r)
+            else:
+                plot_band(ax, c, f"{r} (n={len(runs)})", color=plt.cm.viridis(i / len(RATIOS)))
+        ax.set_title(f"{PAPER_NAMES.get(env, env)}, K1:K2, {PROTOCOL_NAMES[ABLATION_PROTOCOL]}, "
+                     f"{split}")
+        ax.set_xlabel("gradient steps")
+        ax.set_ylabel("return")
+        if absent:
+            ax.text(0.02, 0.02, f"{MISSING}: {', '.join(absent)}", transform=ax.transAxes,
+                    fontsize=8, color="gray")
+        if ax.lines:
+            ax.legend(fontsize=8)
+    fig.suptitle(BAND)
+    save(fig, path, written)
+
+
+def fig_tasks(cells, env: str, path: Path, written: list):
+    """Sec. 5.4: final one-shot return against the number of training tasks; test solid,
+    train dotted (as in the paper's figure)."""
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(6, 4), layout="constrained")
+    absent = []
+    for split, style in (("test", "-"), ("train", ":")):
+        xs, ms, ss = [], [], []
+        for v in GRIDS["tasks"][1](env):
+            runs = cells.get(v.key(env), [])
+            n = dict(v.fields)["n_train_tasks"]
+            if not runs:
+                absent.append(n)
+                continue
+            m, s = mean_std([r.final[f"{ABLATION_PROTOCOL}_{split}"] for r in runs])
+            xs.append(n)
+            ms.append(m)
+            ss.append(0.0 if math.isnan(s) else s)
+        if xs:
+            plot_band(ax, (np.array(xs), np.array(ms), np.array(ss)), split, linestyle=style,
+                      marker="o", color="C0")
+    ax.set_xticks(TASK_COUNTS)
+    ax.set_xlabel("number of training tasks")
+    ax.set_ylabel(f"{PROTOCOL_NAMES[ABLATION_PROTOCOL]} return")
+    ax.set_title(f"{PAPER_NAMES.get(env, env)}: GENTLE, test tasks (solid), train tasks (dotted)"
+                 f"\n{BAND}", fontsize=9)
+    if absent:
+        ax.text(0.02, 0.02, f"{MISSING}: {', '.join(map(str, sorted(set(absent))))} tasks",
+                transform=ax.transAxes, fontsize=8, color="gray")
+    ax.legend(fontsize=8)
+    save(fig, path, written)
+
+
+# ---------------------------------------------------------------------------------------------
+# --commands and --collect
+# ---------------------------------------------------------------------------------------------
+def grid_commands(names: list, seeds: list, envs_: list | None, run_args: str = "") -> list:
+    """One command per run, in order family -> variant -> seed; a run several grids share
+    appears once."""
+    lines = []
+    for name in (list(GRIDS) if "all" in names else names):
+        fams, variants_of = GRIDS[name]
+        for env in envs_ or fams:
+            if name == "tasks" and len(envs.FAMILIES[env].train_ids) < max(TASK_COUNTS):
+                raise ValueError(f"--commands tasks: {env} has only "
+                                 f"{len(envs.FAMILIES[env].train_ids)} training tasks "
+                                 f"(the ablation needs {max(TASK_COUNTS)})")
+            for v in variants_of(env):
+                for s in seeds:
+                    lines.append(v.command(env, s) + (f" {run_args}" if run_args else ""))
+    return list(dict.fromkeys(lines))
+
+
+SMALL_FILES = ("config.json", "metrics.csv", "final.json", "z_test.npz")  # never ckpt.pt
+
+
+def collect_runs(src: Path, dst: Path) -> tuple[int, list]:
+    """Copy the small files of every finished run (final.json present) from src into dst,
+    keeping <env>/<algo>/<tag>/seed<k>. Returns (copied, skipped unfinished paths)."""
+    copied, skipped = 0, []
+    for cfg_path in sorted(src.rglob("config.json")):
+        d = cfg_path.parent
+        rel = d.relative_to(src)
+        if not (d / "final.json").exists():
+            skipped.append(rel)
+            continue
+        (dst / rel).mkdir(parents=True, exist_ok=True)
+        for name in SMALL_FILES:
+            if (d / name).exists():
+                shutil.copy2(d / name, dst / rel / name)
+        copied += 1
+    return copied, skipped
+
+
+# ---------------------------------------------------------------------------------------------
+# main
+# ---------------------------------------------------------------------------------------------
+def make_all(cfg: PlotConfig) -> dict:
+    """Read <root>, write every table and figure. Returns {'tables': [...], 'figures': [...]}."""
+    root = Path(cfg.root)
+    out = Path(cfg.out or cfg.root)
+    runs = load_runs(root)
+    cells = classify(runs, cfg.steps)
+    tables = {
+        "table1": table1(cells, runs, cfg.steps),
+        "table3": table3(cells, runs, cfg.steps),
+        "table4": table4(cells, runs, cfg.steps),
+        "ratio": ablation_table(cells, runs, cfg.steps, "ratio", "K1:K2 sampling ratio, GENTLE",
+                                "ratio"),
+        "tasks": ablation_table(cells, runs, cfg.steps, "tasks", "Number of training tasks, "
+                                "GENTLE (test tasks unchanged)", "n_train_tasks"),
+        "runs": runs_table(runs, cfg.steps),
+    }
+    (out / "tables").mkdir(parents=True, exist_ok=True)
+    written_tables = []
+    for name, text in tables.items():
+        (out / "tables" / f"{name}.md").write_text(text)
+        written_tables.append(out / "tables" / f"{name}.md")
+    figs, skipped = [], []
+    fig_dir = out / "figures"
+    for env in FAMILIES:
+        table1_runs = [r for a in METHODS for r in cells.get(V(a).key(env), [])]
+        if table1_runs:
+            fig_curves(cells, env, fig_dir / f"curves_{env}.png", figs)
+        if any((root / r.path / "z_test.npz").exists() for r in table1_runs):
+            fig_tsne(cells, env, cfg, root, fig_dir / f"tsne_{env}.png", figs)
+        if not table1_runs:
+            skipped.append(f"curves_{env}.png, tsne_{env}.png (no counted Table 1 run)")
+        elif not figs or figs[-1].name != f"tsne_{env}.png":
+            skipped.append(f"tsne_{env}.png (no z_test.npz in the counted Table 1 runs)")
+    for grid, draw in (("ratio", fig_ratio), ("tasks", fig_tasks)):
+        for env in FAMILIES:
+            if any(cells.get(v.key(env)) for v in GRIDS[grid][1](env)) and \
+                    (env == ABLATION_ENV or env in ablation_envs(cells, GRIDS[grid][1])):
+                draw(cells, env, fig_dir / f"{grid}_{env}.png", figs)
+            elif env == ABLATION_ENV:
+                skipped.append(f"{grid}_{env}.png (no counted run)")
+    n_counted = sum(r.reason is None for r in runs)
+    print(f"[plots] {root}: {len(runs)} runs found, {n_counted} counted ({cfg.steps} gradient "
+          f"steps, finished); the others are listed with their reason in tables/runs.md")
+    for p in written_tables + figs:
+        print(f"[plots] wrote {p}")
+    for s in skipped:
+        print(f"[plots] not drawn: {s}")
+    return {"tables": written_tables, "figures": figs}
+
+
+def main(argv=None) -> int:
+    cfg = parse_args(argv)
+    if cfg.commands:
+        try:
+            lines = grid_commands(cfg.commands, parse_seeds(cfg.seeds),
+                                  [e for e in cfg.envs.split(",") if e] or None, cfg.run_args)
+        except ValueError as e:
+            print(f"plots.py: error: {e}", file=sys.stderr)
+            return 2
+        print("\n".join(lines))
+        return 0
+    if cfg.collect:
+        src, dst = Path(cfg.collect), Path(cfg.root)
+        if src.resolve() == dst.resolve():
+            print(f"plots.py: error: --collect {src} is --root itself", file=sys.stderr)
+            return 2
+        copied, skipped = collect_runs(src, dst)
+        print(f"[plots] copied {copied} finished runs from {src} into {dst} "
+              f"({', '.join(SMALL_FILES)}; never ckpt.pt)")
+        for rel in skipped:
+            print(f"[plots] skipped unfinished (no final.json): {src / rel}")
+        return 0
+    make_all(cfg)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

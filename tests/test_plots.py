@@ -1,0 +1,253 @@
+"""plots.py on a small synthetic results folder: cells, means and stds, what is not counted,
+figures as files, the command grid, --collect and CLI errors."""
+
+import csv
+import dataclasses
+import json
+import shlex
+
+import numpy as np
+import pytest
+
+import baselines
+import gentle
+import plots
+from collect import parse_config
+
+HEADLINE = ("given_context_train", "given_context_test", "one_shot_train", "one_shot_test")
+
+
+def resolved(env="point_robot", algo="gentle", **over) -> dict:
+    """config.json as gentle.py / baselines.py write it (their own resolve, no training)."""
+    if algo == "gentle":
+        return dataclasses.asdict(gentle.resolve(gentle.Config(env=env, **over)))
+    return dataclasses.asdict(baselines.resolve(baselines.BaselineConfig(env=env, algo=algo,
+                                                                         **over)))
+
+
+def write_run(root, cfg: dict, value: float | None, tag="t", z_tasks=0):
+    """A run directory. value: every headline metric is value + offset (None: unfinished)."""
+    algo = cfg.get("algo") or "gentle"
+    d = root / cfg["env"] / algo / tag / f"seed{cfg['seed']}"
+    d.mkdir(parents=True)
+    cfg = {**cfg, "tag": tag}
+    (d / "config.json").write_text(json.dumps(cfg))
+    total = cfg["iterations"] * cfg["steps_per_iter"]
+    vals = {k: (value or 0.0) + i for i, k in enumerate(HEADLINE)}  # distinct per metric
+    with open(d / "metrics.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, ["iteration", "grad_steps", *HEADLINE, "critic_loss"])
+        w.writeheader()
+        for frac in (0.5, 1.0) if value is not None else (0.5,):
+            w.writerow({"iteration": int(cfg["iterations"] * frac),
+                        "grad_steps": int(total * frac), "critic_loss": 0.1,
+                        **{k: v * frac for k, v in vals.items()}})
+    if value is not None:
+        (d / "final.json").write_text(json.dumps({**vals, "per_task": {}, "grad_steps": total,
+                                                  "iteration": cfg["iterations"],
+                                                  "env": cfg["env"], "algo": algo,
+                                                  "seed": cfg["seed"], "tag": tag}))
+    if z_tasks:  # z [tasks, 6, latent] around a per-task centre, task [tasks * 6]
+        rng = np.random.default_rng(cfg["seed"])
+        z = rng.normal(size=(z_tasks, 1, 5)) * 3 + rng.normal(size=(z_tasks, 6, 5)) * 0.1
+        np.savez(d / "z_test.npz", z=z.astype(np.float32), task=np.repeat(np.arange(10, 10 +
+                                                                                    z_tasks), 6))
+    return d
+
+
+GC = [1.0, 2.0, 4.0]  # given_context_train of the three counted point_robot GENTLE seeds
+
+
+@pytest.fixture(scope="module")
+def made(tmp_path_factory):
+    root = tmp_path_factory.mktemp("results")
+    for s, v in enumerate(GC):
+        write_run(root, resolved(seed=s), v, tag="paper", z_tasks=10)
+    write_run(root, resolved(seed=3, quick=True), 1000.0, tag="short")       # 3k steps
+    write_run(root, resolved(seed=4), None, tag="paper")                      # unfinished
+    write_run(root, resolved(seed=5, relabel_frac=0.5), 500.0, tag="rf05")    # other setting
+    write_run(root, resolved(seed=0), 700.0, tag="rerun")                     # duplicate seed 0
+    for s in (0, 1):
+        write_run(root, resolved(algo="focal", seed=s), 10.0 * (s + 1), tag="paper", z_tasks=10)
+        write_run(root, resolved(seed=s, objective="contrastive"), -s, tag="contrastive")
+        write_run(root, resolved("ant_dir", "focal", seed=s, context_data="medium"), 100.0 + s,
+                  tag="ctx_medium")
+        write_run(root, resolved("ant_dir", seed=s, ratio="1:0"), 50.0 * s, tag="ratio1-0")
+    write_run(root, resolved(seed=0, relabel=False, policy_relabel=False), -7.0, tag="norel")
+    write_run(root, resolved("ant_dir", seed=0), 300.0, tag="paper")
+    write_run(root, resolved("ant_dir", seed=0, n_train_tasks=4), 200.0, tag="tasks4")
+    out = plots.make_all(plots.PlotConfig(root=str(root), tsne_per_task=6, tsne_perplexity=5))
+    return root, out, {p.stem: p.read_text() for p in out["tables"]}
+
+
+def row(text: str, *first: str) -> list[str]:
+    """The cells of the first markdown row that starts with these cells."""
+    for line in text.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if cells[:len(first)] == list(first):
+            return cells
+    raise AssertionError(f"no row {first} in:\n{text}")
+
+
+def test_table1_cell_is_mean_and_sample_std_over_counted_seeds(made):
+    _, _, t = made
+    gc = row(t["table1"].split("## One-shot")[0], "Point-Robot", "Train")
+    m, s = np.mean(GC), np.std(GC, ddof=1)
+    assert gc[8] == f"{m:.2f} ± {s:.2f} (n=3)" and gc[9] == "-6.46 ± 1.57"  # GENTLE | paper
+    assert f"{np.std(GC):.2f}" not in gc[8]  # not the population std
+    os_test = np.array(GC) + 3  # one_shot_test = value + 3 in write_run
+    r = row(t["table1"].split("## One-shot")[1], "Point-Robot", "Test")
+    assert r[8] == f"{os_test.mean():.2f} ± {os_test.std(ddof=1):.2f} (n=3)"
+    assert r[2] == f"{18.0:.2f} ± {np.std([13, 23], ddof=1):.2f} (n=2)"  # FOCAL: 10+3, 20+3
+    assert "ddof=1" in t["table1"]
+
+
+def test_missing_cells_are_marked_and_paper_numbers_stand_beside(made):
+    _, _, t = made
+    r = row(t["table1"], "Point-Robot", "Train")
+    assert r[4] == plots.MISSING and r[5] == "-5.76 ± 1.02"  # CORRO: no runs
+    r = row(t["table1"], "Walker-Params", "Test")
+    assert r[2::2] == [plots.MISSING] * 4 and r[9] == "335.59 ± 51.55"
+    assert not any(line.startswith("| Cheetah-Dir | Test") for line in t["table1"].splitlines())
+
+
+def test_short_unfinished_differing_and_duplicate_runs_are_not_counted(made):
+    _, _, t = made
+    def reason(table, run):
+        return row(t[table], f"`point_robot/gentle/{run}`")[-1]
+    # --quick turns relabeling off: that short run belongs to Table 3's w/o Relabel cell
+    assert reason("table3", "short/seed3").startswith("budget 3000 gradient steps (30 x 100)")
+    assert reason("table1", "paper/seed4").startswith("unfinished")
+    assert "relabel_frac=0.5 (others: 0.95)" in reason("table1", "rf05/seed5")
+    assert reason("table1", "rerun/seed0") == \
+        "duplicate: same configuration and seed as point_robot/gentle/paper/seed0"
+    for run in ("short/seed3", "paper/seed4", "rf05/seed5", "rerun/seed0"):
+        assert not reason("runs", run).startswith("counted")
+    assert "counted: ratio, table1, table3, table4, tasks" in \
+        row(t["runs"], "`point_robot/gentle/paper/seed0`")[-1]
+
+
+def test_table3_and_table4_cells_come_from_config_fields(made):
+    _, _, t = made
+    r = row(t["table3"], "Point-Robot", "Train")   # one-shot train = value + 2
+    assert r[2] == f"{1.5:.2f} ± {np.std([2, 1], ddof=1):.2f} (n=2)"  # Contrastive
+    assert r[4] == "-5.00 (n=1)"                   # w/o Relabel (policy_relabel is moot then)
+    assert r[6] == plots.MISSING and r[7] == "-16.91 ± 3.59"  # w/o PolicyRelabel
+    assert r[8].endswith("(n=3)")                  # GENTLE = Table 1's runs
+    focal = row(t["table4"], "FOCAL", "Test")      # Ant-Dir; one-shot test = value + 3
+    assert focal[2] == plots.MISSING and focal[3] == "103.20 ± 56.39"
+    assert focal[4] == f"{103.5:.2f} ± {np.std([103, 104], ddof=1):.2f} (n=2)"
+    r = row(t["ratio"], "1:0")
+    assert r[1:] == [f"{27.0:.2f} ± {np.std([2, 52], ddof=1):.2f} (n=2)",
+                     f"{28.0:.2f} ± {np.std([3, 53], ddof=1):.2f} (n=2)"]
+    assert row(t["tasks"], "4")[1] == "202.00 (n=1)" and row(t["tasks"], "5")[1] == plots.MISSING
+
+
+def test_figures_are_png_files(made):
+    _, out, _ = made
+    names = {p.name for p in out["figures"]}
+    assert {"curves_point_robot.png", "tsne_point_robot.png", "curves_ant_dir.png",
+            "ratio_ant_dir.png", "tasks_ant_dir.png"} <= names
+    assert "tsne_ant_dir.png" not in names  # no z_test.npz there: not drawn, not invented
+    for p in out["figures"]:
+        data = p.read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000
+
+
+def test_tsne_uses_sklearn_and_separates_clusters():
+    rng = np.random.default_rng(0)
+    z = np.repeat(np.eye(3, 5) * 10, 12, 0) + rng.normal(size=(36, 5)) * 0.1
+    xy = plots.tsne_2d(z, perplexity=5)
+    assert xy.shape == (36, 2)
+    c = xy.reshape(3, 12, 2).mean(1)  # the three clusters stay apart
+    spread = np.linalg.norm(xy.reshape(3, 12, 2) - c[:, None], axis=-1).max()
+    assert min(np.linalg.norm(c[i] - c[j]) for i in range(3) for j in range(i)) > 2 * spread
+
+
+def test_cell_keys_match_the_configs_gentle_and_baselines_write():
+    for env in plots.FAMILIES:  # plots' family defaults == gentle.resolve's
+        assert plots.run_cell_key(resolved(env)) == plots.V("gentle").key(env)
+        assert plots.run_cell_key(resolved(env, "borel")) == plots.V("borel").key(env)
+    assert plots.run_cell_key(resolved("ant_dir", ratio="1:3")) == plots.V("gentle").key("ant_dir")
+    assert plots.run_cell_key(resolved(relabel=False, ratio="1:9")) == \
+        plots.TABLE3_VARIANTS["no_relabel"].key("point_robot")
+    assert plots.run_cell_key(resolved(policy_relabel=False)) == \
+        plots.TABLE3_VARIANTS["no_policy_relabel"].key("point_robot") != \
+        plots.V("gentle").key("point_robot")
+
+
+@pytest.mark.parametrize("grid,n", [("table1", 6 * 4 * 2), ("table3", 6 * 4 * 2),
+                                    ("table4", 2 * 3 * 2), ("ratio", 7 * 2), ("tasks", 7 * 2),
+                                    ("all", 116)])
+def test_commands_print_one_line_per_run_and_make_the_intended_cell(capsys, grid, n):
+    assert plots.main(["--commands", grid, "--seeds", "2"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == len(set(lines)) == n
+    names = list(plots.GRIDS) if grid == "all" else [grid]
+    want = {(v.key(e), s) for g in names for e in plots.GRIDS[g][0]
+            for v in plots.GRIDS[g][1](e) for s in (0, 1)}
+    got = set()
+    for line in lines:  # each command, parsed by the training script's own CLI, hits its cell
+        argv = shlex.split(line)
+        cls, check = (gentle.Config, gentle.resolve) if argv[1] == "gentle.py" else \
+            (baselines.BaselineConfig, baselines.resolve)
+        got.add((plots.run_cell_key(dataclasses.asdict(check(parse_config(cls, argv[2:])))),
+                 int(argv[argv.index("--seed") + 1])))
+    assert got == want
+
+
+def test_commands_options(capsys):
+    plots.main(["--commands", "table1", "--seeds", "0-2,7", "--envs", "ant_dir",
+                "--run-args", "--device cuda"])
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == 4 * 4
+    assert "python baselines.py --algo focal --env ant_dir --seed 7 --tag paper --device cuda" \
+        in lines
+    plots.main(["--commands", "table3", "--seeds", "1", "--envs", "point_robot"])
+    assert capsys.readouterr().out.splitlines() == [
+        "python gentle.py --env point_robot --seed 0 --objective contrastive --tag contrastive",
+        "python gentle.py --env point_robot --seed 0 --no-relabel --tag no_relabel",
+        "python gentle.py --env point_robot --seed 0 --no-policy-relabel --tag no_policy_relabel",
+        "python gentle.py --env point_robot --seed 0 --tag paper"]
+
+
+@pytest.mark.parametrize("argv,words", [
+    (["--commands", "table9"], ["table9", "table1", "tasks"]),
+    (["--root", "/nonexistent/results"], ["/nonexistent/results", "--collect"]),
+    (["--commands", "table1", "--envs", "pointrobot"], ["pointrobot", "point_robot"]),
+    (["--commands", "table1", "--seeds", "x"], ["'x'"]),
+])
+def test_cli_errors_exit_2_and_name_the_bad_value(capsys, argv, words):
+    with pytest.raises(SystemExit) as e:
+        plots.main(argv)
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and all(w in err for w in words)
+
+
+def test_tasks_grid_refuses_a_family_without_ten_training_tasks(capsys):
+    assert plots.main(["--commands", "tasks", "--envs", "cheetah_dir"]) == 2
+    assert "cheetah_dir" in capsys.readouterr().err
+
+
+def test_collect_copies_small_files_of_finished_runs(tmp_path, capsys):
+    src, dst = tmp_path / "runs", tmp_path / "results"
+    done = write_run(src, resolved(seed=0), 1.0, z_tasks=2)
+    (done / "ckpt.pt").write_bytes(b"big")
+    write_run(src, resolved(seed=1), None)
+    assert plots.main(["--collect", str(src), "--root", str(dst)]) == 0
+    copied = dst / done.relative_to(src)
+    assert sorted(p.name for p in copied.iterdir()) == sorted(plots.SMALL_FILES)
+    assert not (dst / "point_robot/gentle/t/seed1").exists()
+    assert "skipped unfinished" in capsys.readouterr().out
+
+
+def test_paper_numbers_agree_across_tables():
+    """Table 1 one-shot GENTLE = Table 3's GENTLE column; Table 4 expert = Table 1 one-shot."""
+    for split in plots.SPLITS:
+        for env, cols in plots.PAPER_TABLE3[split].items():
+            assert cols[-1] == plots.PAPER_TABLE1["one_shot", split][env][-1]
+        for a in ("focal", "gentle"):
+            assert plots.PAPER_TABLE4["ant_dir"][a, split][0] == \
+                plots.PAPER_TABLE1["one_shot", split]["ant_dir"][plots.METHODS.index(a)]
+    for key, rows in plots.PAPER_TABLE1.items():
+        assert list(rows) == [e for e in plots.FAMILIES if key[1] == "train" or
+                              plots.has_test_split(e)]
