@@ -532,13 +532,7 @@ def bench(algo: str, family: str, seconds: float = 10.0, device="cpu") -> float:
         rows = torch.randperm(T, device=dev)[:mb]
         agent.update(data.sample(rows, cfg.batch), data.sample(rows, cfg.context), rows)
 
-    for _ in range(5):
-        step()
-    t0, k = time.perf_counter(), 0
-    while time.perf_counter() - t0 < seconds:
-        step()
-        k += 1
-    rate = k / (time.perf_counter() - t0)
+    rate = gentle.steps_per_second(step, seconds)
     print(f"{algo} {family}: {rate:.1f} gradient steps/s (meta-batch {mb} x {cfg.batch}, "
           f"nets 3x{cfg.hidden}, {torch.get_num_threads()} threads, {device})")
     return rate

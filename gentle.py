@@ -857,6 +857,17 @@ def synthetic_data(family: str, n_per_task: int = 2000, seed: int = 0) -> collec
     return collect.Dataset(family, "expert", arrays, {})
 
 
+def steps_per_second(step, seconds: float) -> float:
+    """Calls of step() per second over `seconds`, after 5 warm-up calls."""
+    for _ in range(5):
+        step()
+    t0, k = time.perf_counter(), 0
+    while time.perf_counter() - t0 < seconds:
+        step()
+        k += 1
+    return k / (time.perf_counter() - t0)
+
+
 def bench(family: str, seconds: float = 10.0, device="cpu") -> float:
     """Gradient steps/s of Algorithm 2's inner step (TAE + TD3+BC, relabeled context) at the
     official sizes: meta-batch 10 x 256, the family's network width."""
@@ -876,13 +887,7 @@ def bench(family: str, seconds: float = 10.0, device="cpu") -> float:
         rows = torch.randperm(T, device=dev)[:min(cfg.meta_batch, T)]
         agent.update(data.sample(rows, cfg.batch), sample_context(data, rel, rows, cfg), rows)
 
-    for _ in range(5):
-        step()
-    t0, k = time.perf_counter(), 0
-    while time.perf_counter() - t0 < seconds:
-        step()
-        k += 1
-    rate = k / (time.perf_counter() - t0)
+    rate = steps_per_second(step, seconds)
     print(f"{family}: {rate:.1f} gradient steps/s (meta-batch {min(cfg.meta_batch, T)} x "
           f"{cfg.batch}, nets 3x{cfg.hidden}, {torch.get_num_threads()} threads, {device})")
     return rate

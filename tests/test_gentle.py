@@ -198,3 +198,9 @@ def test_cli_errors(args, msg):
     p = subprocess.run([sys.executable, str(ROOT / "gentle.py"), *args], capture_output=True,
                        text=True, cwd=ROOT)
     assert p.returncode == 2 and msg in p.stderr and "Traceback" not in p.stderr, p.stderr
+
+
+def test_bench_reports_a_rate(capsys):
+    rate = gentle.bench("point_robot", seconds=0.3)
+    out = capsys.readouterr().out
+    assert rate > 0 and f"point_robot: {rate:.1f} gradient steps/s (meta-batch 10 x 256" in out
