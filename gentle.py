@@ -671,10 +671,14 @@ def fingerprint(data: TaskData) -> str:
 
 
 def get_dynamics(cfg: Config, fam, data: TaskData) -> Dynamics:
-    """Dynamics ensembles cached per (family, dataset contents, seed, train tasks) and reused."""
+    """Dynamics ensembles cached per (family, dataset contents, seed, train tasks, dynamics
+    settings) and reused."""
+    settings = (cfg.hidden, cfg.ensemble, cfg.dyn_lr, cfg.dyn_batch, cfg.dyn_patience,
+                cfg.dyn_max_epochs)
+    key = hashlib.sha1(repr(settings).encode()).hexdigest()[:6]
     path = Path(cfg.data_dir) / cfg.env / (f"dynamics_{cfg.context_data}_{fingerprint(data)}_"
                                            f"seed{cfg.seed}_tasks{len(data.task_ids)}_"
-                                           f"h{cfg.hidden}_e{cfg.ensemble}.pt")
+                                           f"h{cfg.hidden}_e{cfg.ensemble}_{key}.pt")
     T = len(data.task_ids)
     model = Dynamics(T, cfg.ensemble, fam.obs_dim, fam.act_dim, cfg.hidden,
                      fam.hparams["use_next_obs"]).to(data.obs.device)

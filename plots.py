@@ -647,6 +647,7 @@ def fig_curves(cells, env: str, path: Path, written: list):
                     plot_band(ax, c, f"{METHOD_NAMES[a]} (n={len(runs)})")
             ax.set_title(f"{PAPER_NAMES.get(env, env)}, {PROTOCOL_NAMES[protocol]}, {split}")
             ax.set_xlabel("gradient steps")
+            ax.xaxis.set_major_formatter(lambda x, _: f"{x / 1000:g}k")
             ax.set_ylabel("return")
             if absent:
                 ax.text(0.02, 0.02, f"{MISSING}: {', '.join(absent)}", transform=ax.transAxes,
