@@ -722,6 +722,7 @@ def evaluate_all(agent, cfg, data, seed) -> dict:
     return out
 
 
+RESUME_FREE = ("threads", "bench")  # settings a run may be resumed with changed
 HEADLINE = ("given_context_train", "given_context_test", "one_shot_train", "one_shot_test")
 
 
@@ -749,9 +750,12 @@ def train(cfg: Config, agent_cls=None, _interrupt_at: int | None = None) -> dict
     ckpt_path, it, t_train, t_eval, res = out / "ckpt.pt", 0, 0.0, 0.0, None
     if ckpt_path.exists():
         ck = torch.load(ckpt_path, map_location=device, weights_only=False)
-        if ck["config"] != resolved:
-            raise ValueError(f"{ckpt_path} was written with another configuration; use another "
-                             f"--tag or --out-dir, or delete {out}")
+        differ = sorted(k for k in resolved if k not in RESUME_FREE
+                        and ck["config"].get(k) != resolved[k])
+        if differ:
+            raise ValueError(f"{ckpt_path} was written with another configuration ("
+                             f"{', '.join(differ)} differ); use another --tag or --out-dir, or "
+                             f"delete {out}")
         agent.load_state_dict(ck["agent"])
         it, t_train, t_eval = ck["iteration"], ck["train_s"], ck["eval_s"]
         torch.set_rng_state(ck["torch_rng"])

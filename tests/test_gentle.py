@@ -169,6 +169,9 @@ def test_end_to_end_outputs_and_resume(tiny_data, tmp_path):
     assert set(gentle.HEADLINE) <= set(final) and all(np.isfinite(final[k])
                                                       for k in gentle.HEADLINE)
     assert json.loads((run / "config.json").read_text())["ratio"] == "1:3"
+    # a checkpoint of another configuration is refused, naming what differs
+    with pytest.raises(ValueError, match=r"\(lr differ\)"):
+        gentle.train(gentle.Config(**{**kw, "lr": 1e-3}))
     rows = (run / "metrics.csv").read_text().strip().splitlines()
     assert len(rows) == 1 + 2  # header + evaluations at iterations 2 and 4
     z = np.load(run / "z_test.npz")
