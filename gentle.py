@@ -17,8 +17,9 @@ Everything the paper leaves open follows the official code (LAMDA-RL/GENTLE @ ba
 `pretrain_dynamics.py`); where paper and code disagree this file follows the paper. Every
 deliberate difference is listed in the README's "Paper <-> code" table.
 
-Run: `python gentle.py --quick` (point_robot, small budget; collects small datasets first
-when they are missing) or `python gentle.py --env cheetah_vel --ratio 1:3`.
+Run: `python gentle.py` (point_robot, the paper configuration), `python gentle.py --quick`
+(3k steps without relabeling, ~2 min; collects small datasets first when they are missing) or
+`python gentle.py --env cheetah_vel --ratio 1:3`.
 """
 
 from __future__ import annotations
