@@ -539,15 +539,8 @@ def bench(algo: str, family: str, seconds: float = 10.0, device="cpu") -> float:
 
 
 def main(cfg: BaselineConfig):
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
-    if cfg.bench:
-        for family in ("point_robot", "cheetah_vel"):
-            bench(cfg.algo, family, device=cfg.device)
-        return
-    final = train(cfg)
-    print(f"[{final['algo']}] {cfg.env}: " + ", ".join(f"{k} {final[k]:.2f}"
-                                                      for k in gentle.HEADLINE))
+    gentle.main(cfg, train_fn=train, bench_fn=lambda family, device: bench(cfg.algo, family,
+                                                                         device=device))
 
 
 if __name__ == "__main__":

@@ -902,14 +902,15 @@ def bench(family: str, seconds: float = 10.0, device="cpu") -> float:
     return rate
 
 
-def main(cfg: Config):
+def main(cfg: Config, train_fn=None, bench_fn=None):
+    """CLI body shared with baselines.py: --bench at both official sizes, else train."""
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     if cfg.bench:
         for family in ("point_robot", "cheetah_vel"):
-            bench(family, device=cfg.device)
+            (bench_fn or bench)(family, device=cfg.device)
         return
-    final = train(cfg)
+    final = (train_fn or train)(cfg)
     print(f"[{final['algo']}] {cfg.env}: " + ", ".join(f"{k} {final[k]:.2f}" for k in HEADLINE))
 
 
