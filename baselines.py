@@ -515,10 +515,11 @@ def train(cfg: BaselineConfig, _interrupt_at: int | None = None) -> dict:
     return gentle.train(cfg, AGENTS[cfg.algo], _interrupt_at=_interrupt_at)
 
 
-def bench(algo: str, family: str, seconds: float = 10.0, device="cpu") -> float:
+def bench(algo: str, family: str, seconds: float = 10.0, device="cpu",
+          bf16: bool = False) -> float:
     """Gradient steps/s of one baseline update at the official sizes (meta-batch 10 x 256),
     on synthetic data (CORRO's CVAE fitted for one epoch, not cached)."""
-    cfg = resolve(BaselineConfig(algo=algo, env=family, device=device, cvae_epochs=1))
+    cfg = resolve(BaselineConfig(algo=algo, env=family, device=device, cvae_epochs=1, bf16=bf16))
     fam, dev = envs.get_family(family), torch.device(device)
     m = np.zeros(fam.obs_dim, np.float32)
     data = gentle.TaskData(gentle.synthetic_data(family), fam.train_ids, m, m + 1, dev, True)
@@ -534,13 +535,13 @@ def bench(algo: str, family: str, seconds: float = 10.0, device="cpu") -> float:
 
     rate = gentle.steps_per_second(step, seconds)
     print(f"{algo} {family}: {rate:.1f} gradient steps/s (meta-batch {mb} x {cfg.batch}, "
-          f"nets 3x{cfg.hidden}, {torch.get_num_threads()} threads, {device})")
+          f"nets 3x{cfg.hidden}, {torch.get_num_threads()} threads, {device}"
+          f"{', bf16' if bf16 else ''})")
     return rate
 
 
 def main(cfg: BaselineConfig):
-    gentle.main(cfg, train_fn=train, bench_fn=lambda family, device: bench(cfg.algo, family,
-                                                                         device=device))
+    gentle.main(cfg, train_fn=train, bench_fn=lambda family, **kw: bench(cfg.algo, family, **kw))
 
 
 if __name__ == "__main__":

@@ -59,6 +59,7 @@ class Config:
     quick: bool = False             # small budget that finishes in minutes on a CPU
     threads: int = 0                # torch CPU threads (0: torch default)
     bench: bool = False             # print gradient steps/s at the official sizes and exit
+    bf16: bool = False              # bfloat16 autocast in the gradient step (speed; README)
     # Schedule (official: 500 iterations x 400 gradient steps)
     iterations: int = 500
     steps_per_iter: int = 400
@@ -485,6 +486,10 @@ class GENTLE:
         self.policy_opt = adam(self.policy.parameters(), cfg.lr)
         self.critic_opt = adam(self.critics.parameters(), cfg.lr)
         self.steps = 0
+        # --bf16: the gradient step's forward passes in bfloat16 (weights, optimisers, backward
+        # accumulation, relabeling and evaluation stay float32)
+        self.autocast = lambda: torch.autocast(torch.device(device).type, torch.bfloat16,
+                                               enabled=cfg.bf16)
 
     # -- encoder interface used by `evaluate` (baselines implement the same two methods) --
     @torch.no_grad()
@@ -509,10 +514,12 @@ class GENTLE:
 
     def update(self, rl: dict, ctx_batch: dict, rows) -> dict:
         cfg = self.cfg
-        loss_c, z = self.context_loss(ctx_batch, rows)
-        # task representation detached into actor and critics: no RL gradient into the encoder
-        z_b = z.detach()[:, None].expand(-1, rl["obs"].shape[1], -1)       # [T, B, m]
-        q_loss, q = td3bc_critic_loss(rl, z_b, self.policy_t, self.critics, self.critics_t, cfg)
+        with self.autocast():
+            loss_c, z = self.context_loss(ctx_batch, rows)
+            # task representation detached into actor and critics: no RL gradient into the TAE
+            z_b = z.detach()[:, None].expand(-1, rl["obs"].shape[1], -1)   # [T, B, m]
+            q_loss, q = td3bc_critic_loss(rl, z_b, self.policy_t, self.critics, self.critics_t,
+                                          cfg)
         # the two losses share no parameters (z is detached): one backward pass for both
         self.tae_opt.zero_grad(set_to_none=True)
         self.critic_opt.zero_grad(set_to_none=True)
@@ -522,7 +529,8 @@ class GENTLE:
         info = {"context_loss": loss_c.item(), "critic_loss": q_loss.item(),
                 "q": q.mean().item()}
         if self.steps % cfg.policy_freq == 0:
-            pi_loss = td3bc_actor_loss(rl, z_b, self.policy, self.critics, cfg)
+            with self.autocast():
+                pi_loss = td3bc_actor_loss(rl, z_b, self.policy, self.critics, cfg)
             self.policy_opt.zero_grad(set_to_none=True)
             pi_loss.backward(inputs=list(self.policy.parameters()))
             self.policy_opt.step()
@@ -751,8 +759,9 @@ def train(cfg: Config, agent_cls=None, _interrupt_at: int | None = None) -> dict
     ckpt_path, it, t_train, t_eval, res = out / "ckpt.pt", 0, 0.0, 0.0, None
     if ckpt_path.exists():
         ck = torch.load(ckpt_path, map_location=device, weights_only=False)
-        differ = sorted(k for k in resolved if k not in RESUME_FREE
-                        and ck["config"].get(k) != resolved[k])
+        default = {f.name: f.default for f in dataclasses.fields(cfg)}  # for fields added
+        differ = sorted(k for k in resolved if k not in RESUME_FREE     # after the checkpoint
+                        and ck["config"].get(k, default[k]) != resolved[k])
         if differ:
             raise ValueError(f"{ckpt_path} was written with another configuration ("
                              f"{', '.join(differ)} differ); use another --tag or --out-dir, or "
@@ -877,10 +886,10 @@ def steps_per_second(step, seconds: float) -> float:
     return k / (time.perf_counter() - t0)
 
 
-def bench(family: str, seconds: float = 10.0, device="cpu") -> float:
+def bench(family: str, seconds: float = 10.0, device="cpu", bf16: bool = False) -> float:
     """Gradient steps/s of Algorithm 2's inner step (TAE + TD3+BC, relabeled context) at the
     official sizes: meta-batch 10 x 256, the family's network width."""
-    cfg = resolve(Config(env=family, device=device))
+    cfg = resolve(Config(env=family, device=device, bf16=bf16))
     fam = envs.get_family(family)
     dev = torch.device(device)
     ds = synthetic_data(family)
@@ -898,7 +907,8 @@ def bench(family: str, seconds: float = 10.0, device="cpu") -> float:
 
     rate = steps_per_second(step, seconds)
     print(f"{family}: {rate:.1f} gradient steps/s (meta-batch {min(cfg.meta_batch, T)} x "
-          f"{cfg.batch}, nets 3x{cfg.hidden}, {torch.get_num_threads()} threads, {device})")
+          f"{cfg.batch}, nets 3x{cfg.hidden}, {torch.get_num_threads()} threads, {device}"
+          f"{', bf16' if bf16 else ''})")
     return rate
 
 
@@ -908,7 +918,7 @@ def main(cfg: Config, train_fn=None, bench_fn=None):
         torch.set_num_threads(cfg.threads)
     if cfg.bench:
         for family in ("point_robot", "cheetah_vel"):
-            (bench_fn or bench)(family, device=cfg.device)
+            (bench_fn or bench)(family, device=cfg.device, bf16=cfg.bf16)
         return
     final = (train_fn or train)(cfg)
     print(f"[{final['algo']}] {cfg.env}: " + ", ".join(f"{k} {final[k]:.2f}" for k in HEADLINE))

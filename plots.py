@@ -257,6 +257,8 @@ def cell_key(env: str, algo: str, **fields) -> tuple:
     return tuple(sorted(key.items()))
 
 
+# config fields added after runs were recorded -> the behaviour of runs written before them
+LATER_FIELDS = {"bf16": False}
 KEY_FIELDS = ("env", "algo", "objective", "relabel", "policy_relabel", "ratio", "n_train_tasks",
               "context_data")
 # Fields that do not change a run's result (or are checked on their own: the budget).
@@ -344,8 +346,10 @@ class Run:
         return f"{self.config['env']}/{self.config.get('algo') or 'gentle'}"
 
     def settings(self) -> dict:
-        """Every result-changing field that is not part of the cell key."""
-        return {k: v for k, v in self.config.items() if k not in KEY_FIELDS + RUN_FIELDS}
+        """Every result-changing field that is not part of the cell key (fields added to the
+        configs later read as the value that older runs used)."""
+        return {**LATER_FIELDS, **{k: v for k, v in self.config.items()
+                                   if k not in KEY_FIELDS + RUN_FIELDS}}
 
 
 def load_runs(root: Path) -> list[Run]:

@@ -182,6 +182,11 @@ def test_end_to_end_outputs_and_resume(tiny_data, tmp_path):
         gentle.train(gentle.Config(**kw_b), _interrupt_at=30)
     assert torch.load(tmp_path / "b/point_robot/gentle/default/seed0/ckpt.pt",
                       weights_only=False)["iteration"] == 2
+    # a checkpoint written before a config field existed resumes with that field's default
+    ck_path = tmp_path / "b/point_robot/gentle/default/seed0/ckpt.pt"
+    ck = torch.load(ck_path, weights_only=False)
+    del ck["config"]["bf16"]
+    torch.save(ck, ck_path)
     final_b = gentle.train(gentle.Config(**kw_b))
     assert final_b == final
     rows_b = (tmp_path / "b/point_robot/gentle/default/seed0/metrics.csv").read_text()
@@ -207,3 +212,24 @@ def test_bench_reports_a_rate(capsys):
     rate = gentle.bench("point_robot", seconds=0.3)
     out = capsys.readouterr().out
     assert rate > 0 and f"point_robot: {rate:.1f} gradient steps/s (meta-batch 10 x 256" in out
+
+
+def test_bf16_step_keeps_float32_state(tiny_data):
+    """--bf16: the forward passes run in bfloat16; weights and optimiser state stay float32
+    and every network still learns."""
+    cfg, fam, data, agent = setup(tiny_data, bf16=True)
+    rows = torch.arange(cfg.meta_batch)
+    before = {k: [p.clone() for p in m.parameters()] for k, m in
+              (("tae", agent.tae), ("policy", agent.policy), ("critics", agent.critics))}
+    for _ in range(2):  # the actor steps every policy_freq = 2 steps
+        info = agent.update(data["train"].sample(rows, cfg.batch),
+                            data["ctx"].sample(rows, cfg.context), rows)
+    assert all(np.isfinite(v) for v in info.values())
+    for k, params in before.items():
+        now = list(getattr(agent, k).parameters())
+        assert all(p.dtype == torch.float32 for p in now), k
+        assert any(not torch.equal(a, b) for a, b in zip(params, now)), f"{k} did not change"
+    with agent.autocast():  # and the matmuls really run in bfloat16
+        assert agent.critics(data["train"].sample(rows, 4)["obs"],
+                             data["train"].sample(rows, 4)["act"],
+                             torch.zeros(len(rows), 4, cfg.latent)).dtype == torch.bfloat16

@@ -61,7 +61,11 @@ GC = [1.0, 2.0, 4.0]  # given_context_train of the three counted point_robot GEN
 def made(tmp_path_factory):
     root = tmp_path_factory.mktemp("results")
     for s, v in enumerate(GC):
-        write_run(root, resolved(seed=s), v, tag="paper", z_tasks=10)
+        cfg = resolved(seed=s)
+        if s == 2:  # written before the bf16 field existed: counts with the bf16=False runs
+            del cfg["bf16"]
+        write_run(root, cfg, v, tag="paper", z_tasks=10)
+    write_run(root, resolved(seed=6, bf16=True), 600.0, tag="bf16")           # other setting
     write_run(root, resolved(seed=3, quick=True), 1000.0, tag="short")       # 3k steps
     write_run(root, resolved(seed=4), None, tag="paper")                      # unfinished
     write_run(root, resolved(seed=5, relabel_frac=0.5), 500.0, tag="rf05")    # other setting
@@ -118,9 +122,10 @@ def test_short_unfinished_differing_and_duplicate_runs_are_not_counted(made):
     assert reason("table3", "short/seed3").startswith("budget 3000 gradient steps (30 x 100)")
     assert reason("table1", "paper/seed4").startswith("unfinished")
     assert "relabel_frac=0.5 (others: 0.95)" in reason("table1", "rf05/seed5")
+    assert "bf16=True (others: False)" in reason("table1", "bf16/seed6")
     assert reason("table1", "rerun/seed0") == \
         "duplicate: same configuration and seed as point_robot/gentle/paper/seed0"
-    for run in ("short/seed3", "paper/seed4", "rf05/seed5", "rerun/seed0"):
+    for run in ("short/seed3", "paper/seed4", "rf05/seed5", "rerun/seed0", "bf16/seed6"):
         assert not reason("runs", run).startswith("counted")
     assert "counted: ratio, table1, table3, table4, tasks" in \
         row(t["runs"], "`point_robot/gentle/paper/seed0`")[-1]
