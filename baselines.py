@@ -31,6 +31,7 @@ of gentle.py; outputs go to runs/<env>/<algo>/<tag>/seed<k>/ exactly as gentle.p
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -290,6 +291,19 @@ def corro_negatives(anchor: dict, k: int, mode: str, use_next_obs: bool, cvae: C
     return {"obs": obs, "act": act, "rew": rew, "next_obs": nxt}
 
 
+@torch.no_grad()
+def negative_gap(cvae: CVAE, data: gentle.TaskData, n: int = 500, k: int = 16) -> dict:
+    """How far the generative negatives' rewards r~ fall from the anchor's own reward r, over
+    n anchors per training task: mean |r~ - r| and the std of the k draws at one (s, a). A
+    generator that has learned p(r | s, a) of a single task (expert data reveal the task
+    through (s, a)) gives negatives that are near-copies of the positive (README, CORRO)."""
+    rows = torch.arange(len(data.task_ids), device=data.packed.device)
+    b = data.gather(rows, data.index(rows, n))                              # [T, n, .]
+    r_neg = cvae.sample(torch.cat([b["obs"], b["act"]], -1), k)[..., 0]    # [T, n, k]
+    return {"mean_abs_gap": (r_neg - b["rew"][..., None]).abs().mean().item(),
+            "std_at_sa": r_neg.std(-1).mean().item()}
+
+
 def infonce(q, key, neg, temperature: float):
     """InfoNCE with one positive and K negatives per anchor, cosine scores (the embeddings are
     unit vectors): q, key [N, m], neg [N, K, m] -> mean cross-entropy with the positive first."""
@@ -333,14 +347,19 @@ class CORRO(Baseline):
         path = self.cvae_path(data["ctx"])
         if cache and path.exists():
             self.cvae.load_state_dict(torch.load(path, map_location=self.device))
-            return
-        t0 = time.time()
-        model = fit_cvae(data["ctx"], self.use_next_obs, self.cfg)
-        self.cvae.load_state_dict(model.state_dict())
-        if cache:
-            torch_save(path, model.state_dict())
-        print(f"[corro] CVAE: {self.cfg.cvae_epochs} epochs, {time.time() - t0:.0f} s, "
-              f"final loss {model.final_loss:.4g}" + (f" -> {path}" if cache else ""))
+        else:
+            t0 = time.time()
+            model = fit_cvae(data["ctx"], self.use_next_obs, self.cfg)
+            self.cvae.load_state_dict(model.state_dict())
+            if cache:
+                torch_save(path, model.state_dict())
+            print(f"[corro] CVAE: {self.cfg.cvae_epochs} epochs, {time.time() - t0:.0f} s, "
+                  f"final loss {model.final_loss:.4g}" + (f" -> {path}" if cache else ""))
+        gap = negative_gap(self.cvae, data["ctx"])
+        print(f"[corro] CVAE negatives: mean |r~ - r| {gap['mean_abs_gap']:.3f}, std at a fixed "
+              f"(s, a) {gap['std_at_sa']:.3f} (reward_randomize: "
+              f"{self.cfg.corro_reward_std * math.sqrt(2 / math.pi):.3f}, "
+              f"{self.cfg.corro_reward_std:.3f})")
 
     def context_loss(self, ctx_batch, rows):
         cfg, dev = self.cfg, self.device

@@ -296,3 +296,23 @@ def test_cli_errors(args, msg):
     p = subprocess.run([sys.executable, str(ROOT / "baselines.py"), *args], capture_output=True,
                        text=True, cwd=ROOT)
     assert p.returncode == 2 and msg in p.stderr and "Traceback" not in p.stderr, p.stderr
+
+
+def test_negative_gap_measures_how_far_negatives_fall_from_the_anchor(tiny_data):
+    cfg, fam, data, agent = setup(tiny_data, "corro")
+    d = data["ctx"]
+
+    class Fixed:  # negatives r~ = 0 at every (s, a): the gap is the mean |r|, no spread
+        def sample(self, x, k):
+            return torch.zeros(*x.shape[:-1], k, 1)
+
+    class Noise:  # r~ ~ N(0, 2^2) independent of (s, a)
+        def sample(self, x, k):
+            return 2.0 * torch.randn(*x.shape[:-1], k, 1)
+
+    torch.manual_seed(0)
+    gap = baselines.negative_gap(Fixed(), d, n=2000)
+    valid = torch.arange(d.N)[None] < d.n[:, None]
+    assert gap["std_at_sa"] == 0.0
+    assert gap["mean_abs_gap"] == pytest.approx(d.rew[valid].abs().mean().item(), rel=0.05)
+    assert baselines.negative_gap(Noise(), d, n=2000)["std_at_sa"] == pytest.approx(2.0, rel=0.05)
