@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -40,6 +41,7 @@ import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+from tqdm import tqdm
 
 import envs
 import gentle
@@ -73,6 +75,8 @@ class BaselineConfig(gentle.Config):
     borel_decoder_hidden: int = 32  # decoders: 2 hidden layers
     borel_kl_weight: float = 0.05
     borel_elbo_terms: int = 16      # posteriors q_t decoded per context (0: all C+1, official)
+    # Encoder schedule (official CORRO: pretrained 200k steps, BOReL: 100 epochs, then frozen)
+    encoder_pretrain: int = 0       # steps of the encoder alone, then frozen (0: alongside RL)
 
 
 QUICK = dict(cvae_epochs=20)        # on top of gentle.QUICK
@@ -107,7 +111,7 @@ def resolve(cfg: BaselineConfig) -> BaselineConfig:
               "borel_decoder_hidden"):
         if getattr(c, k) <= 0:
             raise ValueError(f"--{k.replace('_', '-')} must be positive, got {getattr(c, k)}")
-    for k in ("cvae_beta", "borel_kl_weight", "borel_elbo_terms"):
+    for k in ("cvae_beta", "borel_kl_weight", "borel_elbo_terms", "encoder_pretrain"):
         if getattr(c, k) < 0:
             raise ValueError(f"--{k.replace('_', '-')} must be >= 0, got {getattr(c, k)}")
     if c.context < 2:
@@ -135,6 +139,36 @@ class Baseline(gentle.GENTLE):
 
     def make_encoder(self, cfg, fam) -> nn.Module:
         raise NotImplementedError
+
+    def encoder_loss(self, ctx_batch, rows):
+        """The method's representation loss on one context batch -> (loss, z [T, m])."""
+        raise NotImplementedError
+
+    def context_loss(self, ctx_batch, rows):
+        """What GENTLE.update trains the encoder on: the method's loss, or nothing once the
+        encoder is pretrained and frozen (--encoder-pretrain)."""
+        if self.cfg.encoder_pretrain:
+            z = self.infer_z(context_of(ctx_batch, self.use_next_obs))
+            return z.new_zeros(()), z
+        return self.encoder_loss(ctx_batch, rows)
+
+    def prepare(self, data: dict, cache: bool = True):
+        """--encoder-pretrain N: N steps of the encoder alone on real context batches (same
+        meta-batch and context size as training), then frozen (official CORRO and BOReL)."""
+        cfg, d = self.cfg, data["ctx"]
+        T = len(d.task_ids)
+        for _ in tqdm(range(cfg.encoder_pretrain), desc=f"{self.algo} encoder", unit="step",
+                      file=sys.stdout, dynamic_ncols=True, mininterval=2.0,
+                      disable=not cfg.encoder_pretrain):
+            rows = gentle.meta_batch_rows(cfg, T, self.device)
+            with self.autocast():
+                loss, _ = self.encoder_loss(d.sample(rows, cfg.context), rows)
+            self.encoder_opt.zero_grad(set_to_none=True)
+            loss.backward()
+            self.encoder_opt.step()
+        if cfg.encoder_pretrain:
+            print(f"[{self.algo}] encoder pretrained for {cfg.encoder_pretrain} steps "
+                  f"(final loss {loss.item():.4g}), then frozen")
 
     @torch.no_grad()
     def infer_z(self, ctx):                                 # [T, C, d] -> [T, m]
@@ -201,7 +235,7 @@ class FOCAL(Baseline):
     def make_encoder(self, cfg, fam):
         return PooledEncoder(self.ctx_dim, cfg.hidden, cfg.latent, 3, "tanh")
 
-    def context_loss(self, ctx_batch, rows):
+    def encoder_loss(self, ctx_batch, rows):
         ctx = context_of(ctx_batch, self.use_next_obs)                    # [T, C, d]
         h = ctx.shape[1] // 2
         z2 = self.encoder(torch.stack([ctx[:, :h], ctx[:, h:2 * h]]))     # [2, T, m]
@@ -343,7 +377,7 @@ class CORRO(Baseline):
         """Fit the CVAE on the training tasks' encoder data, cached under data_dir (like the
         dynamics models); it is also part of state_dict, so a checkpoint is self-contained."""
         if self.cvae is None:
-            return
+            return super().prepare(data, cache)
         path = self.cvae_path(data["ctx"])
         if cache and path.exists():
             self.cvae.load_state_dict(torch.load(path, map_location=self.device))
@@ -360,8 +394,9 @@ class CORRO(Baseline):
               f"(s, a) {gap['std_at_sa']:.3f} (reward_randomize: "
               f"{self.cfg.corro_reward_std * math.sqrt(2 / math.pi):.3f}, "
               f"{self.cfg.corro_reward_std:.3f})")
+        super().prepare(data, cache)
 
-    def context_loss(self, ctx_batch, rows):
+    def encoder_loss(self, ctx_batch, rows):
         cfg, dev = self.cfg, self.device
         emb = self.encoder.embed(context_of(ctx_batch, self.use_next_obs))  # [T, C, m] unit
         T, C = emb.shape[:2]
@@ -515,7 +550,7 @@ class BOReL(Baseline):
     def infer_z(self, ctx):                                 # [T, C, d] -> [T, m]
         return self.encoder.enc(ctx)[0][:, -1]
 
-    def context_loss(self, ctx_batch, rows):
+    def encoder_loss(self, ctx_batch, rows):
         loss, z, _ = borel_elbo(self.encoder.enc, self.encoder.dec, ctx_batch,
                                 self.use_next_obs, self.cfg.borel_kl_weight,
                                 self.cfg.borel_elbo_terms)

@@ -731,6 +731,14 @@ def evaluate_all(agent, cfg, data, seed) -> dict:
     return out
 
 
+def meta_batch_rows(cfg: Config, T: int, device) -> torch.Tensor:
+    """The training tasks of one meta-batch: drawn without replacement (cheetah_dir: its
+    meta_batch of 4 drawn with replacement from its 2 tasks, as official)."""
+    mb = cfg.meta_batch if cfg.env == "cheetah_dir" else min(cfg.meta_batch, T)
+    return torch.randint(T, (mb,), device=device) if mb > T else \
+        torch.randperm(T, device=device)[:mb]
+
+
 RESUME_FREE = ("threads", "bench")  # settings a run may be resumed with changed
 HEADLINE = ("given_context_train", "given_context_test", "one_shot_train", "one_shot_test")
 
@@ -751,12 +759,14 @@ def train(cfg: Config, agent_cls=None, _interrupt_at: int | None = None) -> dict
         torch.manual_seed(cfg.seed)
         dyn = get_dynamics(cfg, fam, data["ctx"]) if cfg.relabel else None
     agent = agent_cls(cfg, fam, device)
-    if hasattr(agent, "prepare"):  # baselines: fit what the encoder needs before training
-        with torch.random.fork_rng(devices=[]):  # (e.g. CORRO's negative-sample generator)
+    ckpt_path, it, t_train, t_eval, res = out / "ckpt.pt", 0, 0.0, 0.0, None
+    # baselines: fit what the encoder needs before training (CORRO's negative-sample generator,
+    # a pretrained encoder); on resume the checkpoint holds it
+    if hasattr(agent, "prepare") and not ckpt_path.exists():
+        with torch.random.fork_rng(devices=[]):
             torch.manual_seed(cfg.seed + 300)
             agent.prepare(data)
     resolved = dataclasses.asdict(cfg)
-    ckpt_path, it, t_train, t_eval, res = out / "ckpt.pt", 0, 0.0, 0.0, None
     if ckpt_path.exists():
         ck = torch.load(ckpt_path, map_location=device, weights_only=False)
         default = {f.name: f.default for f in dataclasses.fields(cfg)}  # for fields added
@@ -776,7 +786,6 @@ def train(cfg: Config, agent_cls=None, _interrupt_at: int | None = None) -> dict
         if (out / "metrics.csv").exists():
             (out / "metrics.csv").unlink()
     T = len(data["train_ids"])
-    mb = min(cfg.meta_batch, T) if cfg.env != "cheetah_dir" else cfg.meta_batch
     bar = tqdm(total=cfg.iterations, initial=it, desc=f"{agent.algo} {cfg.env}", unit="it",
                file=sys.stdout, dynamic_ncols=True, mininterval=2.0)
     while it < cfg.iterations:
@@ -786,9 +795,7 @@ def train(cfg: Config, agent_cls=None, _interrupt_at: int | None = None) -> dict
         for _ in range(cfg.steps_per_iter):
             if _interrupt_at is not None and agent.steps == _interrupt_at:
                 raise KeyboardInterrupt(f"simulated kill at step {agent.steps}")
-            # meta-batch: tasks without replacement (cheetah_dir: 4 draws with replacement)
-            rows = torch.randint(T, (mb,), device=device) if mb > T else \
-                torch.randperm(T, device=device)[:mb]
+            rows = meta_batch_rows(cfg, T, device)
             rl = data["train"].sample(rows, cfg.batch)
             ctx = sample_context(data["ctx"], relabeled, rows, cfg)
             info = agent.update(rl, ctx, rows)

@@ -272,8 +272,9 @@ def test_end_to_end_outputs(tiny_data, tmp_path, monkeypatch, algo):
         algo=algo)), envs.get_family("point_robot"), torch.device("cpu")), "tae")
 
 
-def test_resume_equals_uninterrupted(tiny_data, tmp_path):
-    kw = dict(algo="corro", data_dir=str(tiny_data), **TINY)
+@pytest.mark.parametrize("extra", [{}, {"encoder_pretrain": 20}])
+def test_resume_equals_uninterrupted(tiny_data, tmp_path, extra):
+    kw = dict(algo="corro", data_dir=str(tiny_data), **TINY, **extra)
     final = baselines.train(baselines.BaselineConfig(out_dir=str(tmp_path / "a"), **kw))
     cfg_b = baselines.BaselineConfig(out_dir=str(tmp_path / "b"), **kw)
     with pytest.raises(KeyboardInterrupt):
@@ -284,6 +285,37 @@ def test_resume_equals_uninterrupted(tiny_data, tmp_path):
     strip_times = lambda p: [r.rsplit(",", 2)[0] for r in p.read_text().splitlines()]  # noqa
     assert strip_times(run_b / "metrics.csv") == strip_times(
         tmp_path / "a/point_robot/corro/default/seed0/metrics.csv")
+
+
+@pytest.mark.parametrize("algo", ["focal", "corro"])
+def test_encoder_pretrain_lowers_its_loss_then_freezes(tiny_data, algo):
+    cfg, fam, data, agent = setup(tiny_data, algo, encoder_pretrain=60)
+    rows = torch.arange(10)
+    torch.manual_seed(1)
+    ctx = data["ctx"].sample(rows, cfg.context)
+
+    def enc_loss():
+        torch.manual_seed(2)  # the same CORRO anchors and negatives before and after
+        with torch.no_grad():
+            return agent.encoder_loss(ctx, rows)[0].item()
+
+    agent.prepare(data, cache=False)
+    after = enc_loss()
+    fresh = baselines.AGENTS[algo](cfg, fam, torch.device("cpu"))
+    fresh.cvae = agent.cvae if algo == "corro" else None
+    torch.manual_seed(2)
+    with torch.no_grad():
+        before = fresh.encoder_loss(ctx, rows)[0].item()
+    assert after < before
+    enc = [p.clone() for p in agent.encoder.parameters()]
+    pol = [p.clone() for p in agent.policy.parameters()]
+    for _ in range(2):
+        info = agent.update(data["train"].sample(rows, cfg.batch), ctx, rows)
+    assert info["context_loss"] == 0.0
+    assert all(torch.equal(a, b) for a, b in zip(enc, agent.encoder.parameters()))
+    assert any(not torch.equal(a, b) for a, b in zip(pol, agent.policy.parameters()))
+    torch.testing.assert_close(agent.context_loss(ctx, rows)[1],
+                               agent.infer_z(gentle.context_of(ctx, False)))
 
 
 @pytest.mark.parametrize("args,msg", [
