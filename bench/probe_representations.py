@@ -1,0 +1,92 @@
+"""Probes of a finished run's task representation and of how its meta-policy uses it (the
+figures behind the README's CORRO discussion). For each run directory (with ckpt.pt):
+
+  z spread   within-task RMS spread of z from C random expert transitions of a training task
+             (C = 20, one point_robot episode, and 256, the training context) against the mean
+             distance between task centroids;
+  z use      on the training tasks' expert data: mean |pi(s, z) - a_data| and min Q(s, pi, z)
+             with the task's own z, another task's z and z = 0, and Q of the data's actions;
+  negatives  (CORRO with the CVAE) how far the CVAE's negative rewards fall from the anchor's
+             reward, and, on point_robot, how far the true rewards of the other training tasks
+             at the same (s, a) do (r = -||s' - goal||).
+
+    python bench/probe_representations.py runs/point_robot/corro/TAG/seed0 [more run dirs]
+"""
+import argparse
+import sys
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import baselines  # noqa: E402
+import envs  # noqa: E402
+import gentle  # noqa: E402
+
+
+def load_run(run: Path):
+    ck = torch.load(run / "ckpt.pt", map_location="cpu", weights_only=False)
+    algo = ck["config"].get("algo") or "gentle"
+    C = gentle.Config if algo == "gentle" else baselines.BaselineConfig
+    fields = C.__dataclass_fields__
+    cfg = C(**{k: v for k, v in ck["config"].items() if k in fields})
+    cfg = gentle.resolve(cfg) if algo == "gentle" else baselines.resolve(cfg)
+    fam = envs.get_family(cfg.env)
+    agent = (gentle.GENTLE if algo == "gentle" else baselines.AGENTS[algo])(
+        cfg, fam, torch.device("cpu"))
+    agent.load_state_dict(ck["agent"])
+    return cfg, fam, agent
+
+
+@torch.no_grad()
+def probe(run: Path, n: int = 2000):
+    cfg, fam, agent = load_run(run)
+    data = gentle.load_data(cfg, fam, torch.device("cpu"))
+    d, use_next = data["train"], fam.hparams["use_next_obs"]
+    T = len(d.task_ids)
+    rows = torch.arange(T)
+    z_of = lambda C: agent.infer_z(gentle.context_of(d.gather(rows, d.index(rows, C)), use_next))  # noqa: E731
+    print(f"{run} ({agent.algo}, {cfg.env}, {T} training tasks)")
+    for C in (fam.max_steps, cfg.context):
+        zs = torch.stack([z_of(C) for _ in range(200)], 1)                   # [T, 200, m]
+        within = zs.var(1).sum(-1).mean().sqrt()
+        cent = zs.mean(1)
+        between = torch.cdist(cent, cent)[~torch.eye(T, dtype=torch.bool)].mean()
+        print(f"  z spread, C={C}: within-task {within:.3f}, between centroids {between:.3f}"
+              f" (ratio {within / between:.3f}), mean |z| {cent.norm(dim=-1).mean():.3f}")
+    z = z_of(cfg.context)                                                    # [T, m]
+    b = d.sample(rows, n)
+    expand = lambda zz: zz[:, None].expand(-1, n, -1)  # noqa: E731
+    for name, zz in (("own z", z), ("other task's z", z.roll(1, 0)),
+                     ("z = 0", torch.zeros_like(z))):
+        a = agent.policy(b["obs"], expand(zz), deterministic=True)
+        q = agent.critics(b["obs"], a, expand(zz)).min(0).values.mean()
+        print(f"  z use, {name:>14}: |pi - a_data| {(a - b['act']).abs().mean():.3f}, "
+              f"Q(s, pi) {q:.2f}")
+    q_data = agent.critics(b["obs"], b["act"], expand(z)).min(0).values.mean()
+    print(f"  z use, Q(s, a_data) with own z: {q_data:.2f}")
+    if getattr(agent, "cvae", None) is not None:  # its weights come from the checkpoint
+        gap = baselines.negative_gap(agent.cvae, data["ctx"])
+        print(f"  negatives: CVAE mean |r~ - r| {gap['mean_abs_gap']:.3f}, std at a fixed "
+              f"(s, a) {gap['std_at_sa']:.3f}")
+        if cfg.env == "point_robot":
+            c = data["ctx"]
+            mean, std = (torch.as_tensor(x) for x in data["norm"])
+            goals = torch.tensor([fam.tasks[t]["goal"] for t in c.task_ids])  # [T, 2]
+            p = c.gather(rows, c.index(rows, 500))
+            nxt = p["next_obs"] * std + mean                                  # raw s'
+            r_all = -(nxt[:, :, None] - goals[None, None]).norm(dim=-1)       # [T, 500, T]
+            other = (r_all - p["rew"][..., None]).abs().sum(-1) / (T - 1)
+            print(f"  negatives: true rewards of the other training tasks at the same (s, a): "
+                  f"mean |r_j - r| {other.mean():.3f}, std over tasks {r_all.std(-1).mean():.3f}")
+
+
+if __name__ == "__main__":
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("runs", nargs="+", type=Path)
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    for r in p.parse_args().runs:
+        if not (r / "ckpt.pt").exists():
+            sys.exit(f"{r}: no ckpt.pt (a run directory under runs/<env>/<algo>/<tag>/seed<k>)")
+        probe(r)
