@@ -516,7 +516,7 @@ class GENTLE:
         cfg = self.cfg
         with self.autocast():
             loss_c, z = self.context_loss(ctx_batch, rows)
-            # task representation detached into actor and critics: no RL gradient into the TAE
+            # task representation detached into actor and critics: no RL gradient into the encoder
             z_b = z.detach()[:, None].expand(-1, rl["obs"].shape[1], -1)   # [T, B, m]
             q_loss, q = td3bc_critic_loss(rl, z_b, self.policy_t, self.critics, self.critics_t,
                                           cfg)
