@@ -258,7 +258,7 @@ def cell_key(env: str, algo: str, **fields) -> tuple:
 
 
 # config fields added after runs were recorded -> the behaviour of runs written before them
-LATER_FIELDS = {"bf16": False}
+LATER_FIELDS = {"bf16": False, "encoder_pretrain": 0}
 KEY_FIELDS = ("env", "algo", "objective", "relabel", "policy_relabel", "ratio", "n_train_tasks",
               "context_data")
 # Fields that do not change a run's result (or are checked on their own: the budget).
