@@ -6,6 +6,8 @@ figures behind the README's CORRO discussion). For each run directory (with ckpt
              distance between task centroids;
   z use      on the training tasks' expert data: mean |pi(s, z) - a_data| and min Q(s, pi, z)
              with the task's own z, another task's z and z = 0, and Q of the data's actions;
+  goal probe (point_robot) R^2 on the test tasks of a linear map z -> goal fitted on the
+             training tasks (z from 256 expert transitions);
   negatives  (CORRO with the CVAE) how far the CVAE's negative rewards fall from the anchor's
              reward, and, on point_robot, how far the true rewards of the other training tasks
              at the same (s, a) do (r = -||s' - goal||).
@@ -55,6 +57,18 @@ def probe(run: Path, n: int = 2000):
         print(f"  z spread, C={C}: within-task {within:.3f}, between centroids {between:.3f}"
               f" (ratio {within / between:.3f}), mean |z| {cent.norm(dim=-1).mean():.3f}")
     z = z_of(cfg.context)                                                    # [T, m]
+    if cfg.env == "point_robot":  # is the goal a linear function of z, beyond the train tasks?
+        dt = data["eval_test"]
+        rt = torch.arange(len(dt.task_ids))
+        z_test = agent.infer_z(gentle.context_of(dt.gather(rt, dt.index(rt, cfg.context)),
+                                                 use_next))
+        goal = lambda ids: torch.tensor([fam.tasks[t]["goal"] for t in ids])  # noqa: E731
+        ones = lambda x: torch.cat([x, torch.ones(len(x), 1)], 1)  # noqa: E731
+        w = torch.linalg.lstsq(ones(z), goal(d.task_ids)).solution           # [m+1, 2]
+        g = goal(dt.task_ids)
+        r2 = 1 - ((ones(z_test) @ w - g) ** 2).sum() / ((g - g.mean(0)) ** 2).sum()
+        print(f"  goal probe: linear z -> goal fitted on the {T} training tasks, R^2 on the "
+              f"{len(dt.task_ids)} test tasks {r2:.3f}")
     b = d.sample(rows, n)
     expand = lambda zz: zz[:, None].expand(-1, n, -1)  # noqa: E731
     for name, zz in (("own z", z), ("other task's z", z.roll(1, 0)),
