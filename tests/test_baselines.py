@@ -323,6 +323,7 @@ def test_encoder_pretrain_lowers_its_loss_then_freezes(tiny_data, algo):
     ([], "--algo is required: choose one of focal, corro, borel"),
     (["--algo", "corro", "--corro-negatives", "gan"], "--corro-negatives 'gan'"),
     (["--algo", "focal", "--relabel"], "--relabel: the baselines use real context only"),
+    (["--algo", "borel", "--encoder-pretrain", "-5"], "--encoder-pretrain must be >= 0, got -5"),
 ])
 def test_cli_errors(args, msg):
     p = subprocess.run([sys.executable, str(ROOT / "baselines.py"), *args], capture_output=True,
