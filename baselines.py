@@ -578,13 +578,12 @@ def bench(algo: str, family: str, seconds: float = 10.0, device="cpu",
     m = np.zeros(fam.obs_dim, np.float32)
     data = gentle.TaskData(gentle.synthetic_data(family), fam.train_ids, m, m + 1, dev, True)
     agent = AGENTS[algo](cfg, fam, dev)
-    if hasattr(agent, "prepare"):
-        agent.prepare({"ctx": data}, cache=False)
+    agent.prepare({"ctx": data}, cache=False)
     T = len(fam.train_ids)
     mb = min(cfg.meta_batch, T)
 
     def step():
-        rows = torch.randperm(T, device=dev)[:mb]
+        rows = gentle.meta_batch_rows(cfg, T, dev)
         agent.update(data.sample(rows, cfg.batch), data.sample(rows, cfg.context), rows)
 
     rate = gentle.steps_per_second(step, seconds)

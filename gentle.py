@@ -909,7 +909,7 @@ def bench(family: str, seconds: float = 10.0, device="cpu", bf16: bool = False) 
     T = len(fam.train_ids)
 
     def step():
-        rows = torch.randperm(T, device=dev)[:min(cfg.meta_batch, T)]
+        rows = meta_batch_rows(cfg, T, dev)
         agent.update(data.sample(rows, cfg.batch), sample_context(data, rel, rows, cfg), rows)
 
     rate = steps_per_second(step, seconds)

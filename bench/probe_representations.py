@@ -47,7 +47,10 @@ def probe(run: Path, n: int = 2000):
     d, use_next = data["train"], fam.hparams["use_next_obs"]
     T = len(d.task_ids)
     rows = torch.arange(T)
-    z_of = lambda C: agent.infer_z(gentle.context_of(d.gather(rows, d.index(rows, C)), use_next))  # noqa: E731
+
+    def z_of(C):  # z of every training task from C random expert transitions -> [T, m]
+        return agent.infer_z(gentle.context_of(d.gather(rows, d.index(rows, C)), use_next))
+
     print(f"{run} ({agent.algo}, {cfg.env}, {T} training tasks)")
     for C in (fam.max_steps, cfg.context):
         zs = torch.stack([z_of(C) for _ in range(200)], 1)                   # [T, 200, m]
