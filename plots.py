@@ -14,6 +14,8 @@ Reads only what gentle.py and baselines.py write, `<root>/<env>/<algo>/<tag>/see
     Fig. tasks (Sec. 5.4)  4-10 training tasks    figures/tasks_<env>.png, tables/tasks.md
     (learning curves)      return vs gradient     figures/curves_<env>.png
                            steps, per protocol
+    (--quick preset)       Table 1's layout for   tables/quick.md
+                           the 3k-step preset
     (inventory)            every run found and    tables/runs.md
                            why it is (not) counted
 
@@ -574,6 +576,35 @@ def ablation_table(cells, runs, steps, grid: str, title: str, label: str) -> str
     return "\n".join(out + ["", not_counted(runs, keys), ""])
 
 
+QUICK_STEPS = 3000  # gentle.QUICK: 30 iterations x 100 gradient steps
+
+
+def quick_table(root: Path) -> str:
+    """Table 1's layout for the `--quick` preset (3k gradient steps, its own small datasets):
+    runs with `quick: true` only, the same counting rules at QUICK_STEPS. GENTLE's preset has
+    relabeling off, so its column is the w/o-relabel configuration. No paper numbers: the
+    paper has no such budget."""
+    runs = [r for r in load_runs(root) if r.config and r.config.get("quick")]
+    cells = classify(runs, QUICK_STEPS)
+    variant = {a: V(a, relabel=False) if a == "gentle" else V(a) for a in METHODS}
+    out = ["# The --quick preset on every family (not a paper table)", "",
+           f"Return of the last checkpoint of `--quick` runs ({QUICK_STEPS} gradient steps, "
+           f"on the preset's own datasets, collected by a 4k-step SAC run per task; GENTLE "
+           f"without relabeling): mean ± sample standard deviation (ddof=1) over seeds, "
+           f"n = number of seeds; `{MISSING}` = no such run. A check that every method runs "
+           f"end to end on every family and learns something, not a reproduction."]
+    keys = {v.key(e) for v in variant.values() for e in FAMILIES}
+    for protocol in PROTOCOLS:
+        rows = []
+        for env, split in split_rows(FAMILIES):
+            rows.append([PAPER_NAMES.get(env, env), split.capitalize()] + [
+                cell_text(cells.get(variant[a].key(env), []), f"{protocol}_{split}")
+                for a in METHODS])
+        out += ["", f"## {PROTOCOL_NAMES[protocol].capitalize()}", "",
+                md_table(["Environment", "Task set"] + [METHOD_NAMES[a] for a in METHODS], rows)]
+    return "\n".join(out + ["", not_counted(runs, keys), ""])
+
+
 def runs_table(runs: list[Run], steps: int) -> str:
     member = defaultdict(list)  # cell key -> grids that use it
     for grid, (fams, variants_of) in GRIDS.items():
@@ -820,6 +851,7 @@ def make_all(cfg: PlotConfig) -> dict:
                                 "ratio"),
         "tasks": ablation_table(cells, runs, cfg.steps, "tasks", "Number of training tasks, "
                                 "GENTLE (test tasks unchanged)", "n_train_tasks"),
+        "quick": quick_table(root),
         "runs": runs_table(runs, cfg.steps),
     }
     (out / "tables").mkdir(parents=True, exist_ok=True)

@@ -67,6 +67,9 @@ def made(tmp_path_factory):
         write_run(root, cfg, v, tag="paper", z_tasks=10)
     write_run(root, resolved(seed=6, bf16=True), 600.0, tag="bf16")           # other setting
     write_run(root, resolved(seed=3, quick=True), 1000.0, tag="short")       # 3k steps
+    for s in (0, 1):  # --quick baselines on a MuJoCo family (tables/quick.md only)
+        write_run(root, resolved("cheetah_vel", "corro", seed=s, quick=True), -100.0 * (s + 1),
+                  tag="quick")
     write_run(root, resolved(seed=4), None, tag="paper")                      # unfinished
     write_run(root, resolved(seed=5, relabel_frac=0.5), 500.0, tag="rf05")    # other setting
     write_run(root, resolved(seed=0), 700.0, tag="rerun")                     # duplicate seed 0
@@ -129,6 +132,16 @@ def test_short_unfinished_differing_and_duplicate_runs_are_not_counted(made):
         assert not reason("runs", run).startswith("counted")
     assert "counted: ratio, table1, table3, table4, tasks" in \
         row(t["runs"], "`point_robot/gentle/paper/seed0`")[-1]
+
+
+def test_quick_table_counts_only_quick_runs_at_the_preset_budget(made):
+    _, _, t = made
+    q = t["quick"].split("## One-shot")[0]
+    r = row(q, "Point-Robot", "Train")           # columns: FOCAL, CORRO, BOReL, GENTLE
+    assert r[2:] == [plots.MISSING] * 3 + ["1000.00 (n=1)"]  # the 3k-step GENTLE run only
+    r = row(q, "Cheetah-Vel", "Test")            # given-context test = value + 1
+    assert r[3] == f"{-149.0:.2f} ± {np.std([-99, -199], ddof=1):.2f} (n=2)"
+    assert row(t["table1"], "Cheetah-Vel", "Test")[4] == plots.MISSING  # not in Table 1
 
 
 def test_table3_and_table4_cells_come_from_config_fields(made):
