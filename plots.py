@@ -28,8 +28,9 @@ Rules (the same for every table and figure):
     listed under "Not counted" with its reason, never averaged in.
   * Within one family and algorithm, the counted runs must agree on every other setting that
     changes results (all config fields except seed, tag, device, threads, out_dir, bench,
-    quick, eval_every and the budget split): the setting shared by most runs is kept, runs that
-    differ are not counted and the differing fields are named. One run per configuration and
+    quick, eval_every and the budget split): the setting shared by most runs is kept (a tie:
+    the one with the opt-in switches off, OPT_IN_DEFAULTS), runs that differ are not counted
+    and the differing fields are named. One run per configuration and
     seed (a second, e.g. under another tag, is a duplicate).
   * A cell is mean ± sample standard deviation (ddof=1) over seeds of final.json's value (the
     last checkpoint, as in the paper), with n = seeds; `missing` where no run counts.
@@ -261,6 +262,8 @@ def cell_key(env: str, algo: str, **fields) -> tuple:
 
 # config fields added after runs were recorded -> the behaviour of runs written before them
 LATER_FIELDS = {"bf16": False, "encoder_pretrain": 0}
+# opt-in switches at their defaults: among equally common settings, the one with more of these
+OPT_IN_DEFAULTS = {**LATER_FIELDS, "corro_negatives": "generative"}
 KEY_FIELDS = ("env", "algo", "objective", "relabel", "policy_relabel", "ratio", "n_train_tasks",
               "context_data")
 # Fields that do not change a run's result (or are checked on their own: the budget).
@@ -412,7 +415,9 @@ def classify(runs: list[Run], steps: int) -> dict[tuple, list[Run]]:
             groups[r.env_algo].append(r)
     for name, group in groups.items():
         sigs = [json.dumps(r.settings(), sort_keys=True) for r in group]
-        ref = Counter(sigs).most_common(1)[0][0]  # ties: the first in path order
+        count = Counter(sigs)  # the most common; ties: opt-in switches off, then path order
+        ref = max(count, key=lambda sig: (count[sig], sum(
+            json.loads(sig).get(k, v) == v for k, v in OPT_IN_DEFAULTS.items())))
         ref_settings = json.loads(ref)
         for r, s in zip(group, sigs):
             if s != ref:

@@ -67,6 +67,7 @@ def made(tmp_path_factory):
         write_run(root, cfg, v, tag="paper", z_tasks=10)
     write_run(root, resolved(seed=6, bf16=True), 600.0, tag="bf16")           # other setting
     write_run(root, resolved(seed=3, quick=True), 1000.0, tag="short")       # 3k steps
+    write_run(root, resolved(seed=4, quick=True, bf16=True), 2000.0, tag="a_bf16")  # a tie
     for s in (0, 1):  # --quick baselines on a MuJoCo family (tables/quick.md only)
         write_run(root, resolved("cheetah_vel", "corro", seed=s, quick=True), -100.0 * (s + 1),
                   tag="quick")
@@ -138,7 +139,10 @@ def test_quick_table_counts_only_quick_runs_at_the_preset_budget(made):
     _, _, t = made
     q = t["quick"].split("## One-shot")[0]
     r = row(q, "Point-Robot", "Train")           # columns: FOCAL, CORRO, BOReL, GENTLE
-    assert r[2:] == [plots.MISSING] * 3 + ["1000.00 (n=1)"]  # the 3k-step GENTLE run only
+    # the 3k-step fp32 GENTLE run only: it ties with a bf16 one earlier in path order, and
+    # ties keep the opt-in switches off
+    assert r[2:] == [plots.MISSING] * 3 + ["1000.00 (n=1)"]
+    assert "bf16=True (others: False)" in row(t["quick"], "`point_robot/gentle/a_bf16/seed4`")[-1]
     r = row(q, "Cheetah-Vel", "Test")            # given-context test = value + 1
     assert r[3] == f"{-149.0:.2f} ± {np.std([-99, -199], ddof=1):.2f} (n=2)"
     assert row(t["table1"], "Cheetah-Vel", "Test")[4] == plots.MISSING  # not in Table 1
