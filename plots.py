@@ -51,7 +51,7 @@ import math
 import shutil
 import sys
 from collections import Counter, defaultdict
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -584,12 +584,12 @@ def ablation_table(cells, runs, steps, grid: str, title: str, label: str) -> str
 QUICK_STEPS = 3000  # gentle.QUICK: 30 iterations x 100 gradient steps
 
 
-def quick_table(root: Path) -> str:
+def quick_table(runs: list[Run]) -> str:
     """Table 1's layout for the `--quick` preset (3k gradient steps, its own small datasets):
-    runs with `quick: true` only, the same counting rules at QUICK_STEPS. GENTLE's preset has
-    relabeling off, so its column is the w/o-relabel configuration. No paper numbers: the
-    paper has no such budget."""
-    runs = [r for r in load_runs(root) if r.config and r.config.get("quick")]
+    runs with `quick: true` only (copies: classify marks them), the same counting rules at
+    QUICK_STEPS. GENTLE's preset has relabeling off, so its column is the w/o-relabel
+    configuration. No paper numbers: the paper has no such budget."""
+    runs = [replace(r) for r in runs if r.config and r.config.get("quick")]
     cells = classify(runs, QUICK_STEPS)
     variant = {a: V(a, relabel=False) if a == "gentle" else V(a) for a in METHODS}
     out = ["# The --quick preset on every family (not a paper table)", "",
@@ -847,6 +847,7 @@ def make_all(cfg: PlotConfig) -> dict:
     root = Path(cfg.root)
     out = Path(cfg.out or cfg.root)
     runs = load_runs(root)
+    quick = quick_table(runs)  # before classify marks the runs for the paper's budget
     cells = classify(runs, cfg.steps)
     tables = {
         "table1": table1(cells, runs, cfg.steps),
@@ -856,7 +857,7 @@ def make_all(cfg: PlotConfig) -> dict:
                                 "ratio"),
         "tasks": ablation_table(cells, runs, cfg.steps, "tasks", "Number of training tasks, "
                                 "GENTLE (test tasks unchanged)", "n_train_tasks"),
-        "quick": quick_table(root),
+        "quick": quick,
         "runs": runs_table(runs, cfg.steps),
     }
     (out / "tables").mkdir(parents=True, exist_ok=True)
