@@ -303,7 +303,13 @@ class Variant:
                             "context_data": "ctx_"}[k] + str(v).replace(":", "-"))
         script = "gentle.py" if self.algo == "gentle" else f"baselines.py --algo {self.algo}"
         return " ".join([f"python {script} --env {env} --seed {seed}", *flags,
+                         *([GRID_SETTINGS[self.algo]] if self.algo in GRID_SETTINGS else []),
                          f"--tag {'_'.join(tag) or 'paper'}"])
+
+
+# Settings outside the cells that our reported runs use, so the grid reruns those (BOReL:
+# the official schedule, encoder pretrained then frozen; README "Baselines").
+GRID_SETTINGS = {"borel": "--encoder-pretrain 2000"}
 
 
 def V(algo: str, **fields) -> Variant:

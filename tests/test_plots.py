@@ -224,6 +224,8 @@ def test_commands_options(capsys):
     assert len(lines) == 4 * 4
     assert "python baselines.py --algo focal --env ant_dir --seed 7 --tag paper --device cuda" \
         in lines
+    assert "python baselines.py --algo borel --env ant_dir --seed 0 --encoder-pretrain 2000 " \
+        "--tag paper --device cuda" in lines  # the schedule of the reported BOReL runs
     plots.main(["--commands", "table3", "--seeds", "1", "--envs", "point_robot"])
     assert capsys.readouterr().out.splitlines() == [
         "python gentle.py --env point_robot --seed 0 --objective contrastive --tag contrastive",
