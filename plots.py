@@ -279,6 +279,11 @@ def run_cell_key(cfg: dict) -> tuple:
                        for k, v in fields.items()})
 
 
+# Settings outside the cells that our reported runs use, so the grid reruns those (BOReL:
+# the official schedule, encoder pretrained then frozen; README "Baselines").
+GRID_SETTINGS = {"borel": "--encoder-pretrain 2000"}
+
+
 @dataclass(frozen=True)
 class Variant:
     """One column of a grid: an algorithm and its ablation fields away from the defaults."""
@@ -305,11 +310,6 @@ class Variant:
         return " ".join([f"python {script} --env {env} --seed {seed}", *flags,
                          *([GRID_SETTINGS[self.algo]] if self.algo in GRID_SETTINGS else []),
                          f"--tag {'_'.join(tag) or 'paper'}"])
-
-
-# Settings outside the cells that our reported runs use, so the grid reruns those (BOReL:
-# the official schedule, encoder pretrained then frozen; README "Baselines").
-GRID_SETTINGS = {"borel": "--encoder-pretrain 2000"}
 
 
 def V(algo: str, **fields) -> Variant:
