@@ -820,7 +820,9 @@ def train(cfg: Config, agent_cls=None, _interrupt_at: int | None = None) -> dict
         res = evaluate_all(agent, cfg, data, cfg.seed + 100)
     final = {**{k: res[k] for k in HEADLINE}, "per_task": {k: res[k + "_tasks"] for k in HEADLINE},
              "iteration": it, "grad_steps": agent.steps, "env": cfg.env, "algo": agent.algo,
-             "seed": cfg.seed, "tag": cfg.tag}
+             "seed": cfg.seed, "tag": cfg.tag,
+             # which datasets the run saw: seeds trained on re-collected data can be told apart
+             "data": {"train": fingerprint(data["train"]), "context": fingerprint(data["ctx"])}}
     if not (out / "z_test.npz").exists():
         save_representations(agent, cfg, data, out / "z_test.npz")
     save_json(out / "final.json", final)

@@ -169,6 +169,9 @@ def test_end_to_end_outputs_and_resume(tiny_data, tmp_path):
     assert set(gentle.HEADLINE) <= set(final) and all(np.isfinite(final[k])
                                                       for k in gentle.HEADLINE)
     assert json.loads((run / "config.json").read_text())["ratio"] == "1:3"
+    # final.json names the datasets: the context fingerprint is the dynamics cache's
+    assert list((tiny_data / "point_robot").glob(f"dynamics_expert_{final['data']['context']}_*"))
+    assert final["data"]["train"] == final["data"]["context"]  # both the expert data here
     # a checkpoint of another configuration is refused, naming what differs
     with pytest.raises(ValueError, match=r"\(lr differ\)"):
         gentle.train(gentle.Config(**{**kw, "lr": 1e-3}))
