@@ -87,7 +87,8 @@ class Config:
     # Relabeling (Sec. 4.3, Algorithm 1)
     relabel: bool = True            # --no-relabel: the context is real data only
     policy_relabel: bool = True     # --no-policy-relabel: keep the dataset's actions
-    relabel_action: str = "sample"  # 'sample' a ~ pi(.|s, z_i) (paper) or 'mean' tanh(mu) (code)
+    relabel_action: str = "sample"  # 'sample' a ~ pi(.|s, z_i) (paper), 'mean' tanh(mu(s, z_i)),
+    #                                 'official' target policy's tanh(mu(s, z_source)) (code)
     ratio: str = ""                 # K1:K2, ego : other-task states ("": 1:3, cheetah_dir 1:1)
     relabel_size: int = 2560        # probing pairs per task per iteration (official 10 x 256)
     relabel_frac: float = 0.95      # share of relabeled transitions in a context batch
@@ -107,6 +108,9 @@ class Config:
 # on 95 % relabeled context, gives the policy a z that real contexts at evaluation do not.
 QUICK = dict(iterations=30, steps_per_iter=100, eval_every=10, relabel=False)
 QUICK_COLLECT_STEPS = 4000  # SAC steps per task when --quick has to collect its own datasets
+
+
+RELABEL_ACTIONS = ("sample", "mean", "official")
 
 
 def parse_ratio(text: str) -> tuple[int, int]:
@@ -141,8 +145,9 @@ def resolve(cfg: Config) -> Config:
                          f"{min(4, n_train)}-{n_train}")
     if c.objective not in ("recon", "contrastive"):
         raise ValueError(f"--objective {c.objective!r}: choose 'recon' or 'contrastive'")
-    if c.relabel_action not in ("sample", "mean"):
-        raise ValueError(f"--relabel-action {c.relabel_action!r}: choose 'sample' or 'mean'")
+    if c.relabel_action not in RELABEL_ACTIONS:
+        raise ValueError(f"--relabel-action {c.relabel_action!r}: choose one of "
+                         f"{', '.join(RELABEL_ACTIONS)}")
     if c.context_data not in collect.DATA_KINDS:
         raise ValueError(f"--context-data {c.context_data!r}: choose one of "
                          f"{', '.join(collect.DATA_KINDS)}")
@@ -440,7 +445,8 @@ def ratio_counts(ratio: str, total: int) -> tuple[int, int]:
 
 
 @torch.no_grad()
-def relabel(data: TaskData, dyn: Dynamics, tae: TAE, policy: Policy, cfg: Config) -> dict:
+def relabel(data: TaskData, dyn: Dynamics, tae: TAE, policy: Policy, cfg: Config,
+            policy_t: Policy | None = None) -> dict:
     """For every training task i: K1 states from D_i and K2 from the other training tasks'
     datasets (uniform over the other tasks), actions a ~ pi(. | s, z_i) from the up-to-date
     meta-policy, labels (r, s') from task i's model M_i. z_i is the task representation of a
@@ -458,8 +464,11 @@ def relabel(data: TaskData, dyn: Dynamics, tae: TAE, policy: Policy, cfg: Config
     if cfg.policy_relabel:
         real = data.sample(rows, cfg.relabel_size)
         z = tae.encode(context_of(real, tae.use_next_obs))               # [T, m]
-        act = policy(obs, z[:, None].expand(-1, obs.shape[1], -1),
-                     deterministic=cfg.relabel_action == "mean")
+        if cfg.relabel_action == "official":  # target policy's mean, z of the states' own task
+            act = policy_t(obs, z[src], deterministic=True)
+        else:
+            act = policy(obs, z[:, None].expand(-1, obs.shape[1], -1),
+                         deterministic=cfg.relabel_action == "mean")
     rew, nxt = dyn.predict(obs, act)
     return {"obs": obs, "act": act, "rew": rew, "next_obs": nxt if nxt is not None
             else probe["next_obs"], "src": src, "n_ego": n1, "n_other": n2}
@@ -790,7 +799,7 @@ def train(cfg: Config, agent_cls=None, _interrupt_at: int | None = None) -> dict
                file=sys.stdout, dynamic_ncols=True, mininterval=2.0)
     while it < cfg.iterations:
         t0 = time.time()
-        relabeled = relabel(data["ctx"], dyn, agent.tae, agent.policy, cfg) \
+        relabeled = relabel(data["ctx"], dyn, agent.tae, agent.policy, cfg, agent.policy_t) \
             if cfg.relabel and hasattr(agent, "tae") else None
         for _ in range(cfg.steps_per_iter):
             if _interrupt_at is not None and agent.steps == _interrupt_at:

@@ -77,6 +77,19 @@ def test_relabel_actions_come_from_current_policy(tiny_data):
         o = gentle.relabel(data["ctx"], MeanModel(), agent.tae, agent.policy, c)
         mu = agent.policy(o["obs"], seen[-1][:, None].expand(-1, 128, -1), deterministic=True)
         assert torch.allclose(o["act"], mu, atol=1e-6) == is_mean
+    # 'official' (official code): the target policy's tanh(mu), conditioned on the z of the task
+    # the probing state comes from (not the target task's)
+    cfg_o = gentle.resolve(gentle.Config(data_dir=str(tiny_data), relabel_action="official",
+                                         **TINY))
+    with torch.no_grad():
+        agent.policy_t.trunk[-1].bias[:fam.act_dim] -= 0.5   # target != current policy
+    o = gentle.relabel(data["ctx"], MeanModel(), agent.tae, agent.policy, cfg_o, agent.policy_t)
+    z_o = seen[-1]
+    assert (o["src"] != torch.arange(10)[:, None]).any()
+    torch.testing.assert_close(o["act"], agent.policy_t(o["obs"], z_o[o["src"]],
+                                                        deterministic=True))
+    assert not torch.allclose(o["act"], agent.policy(o["obs"], z_o[:, None].expand(-1, 128, -1),
+                                                     deterministic=True), atol=1e-3)
     # --no-policy-relabel keeps the dataset's own actions
     cfg2 = gentle.resolve(gentle.Config(data_dir=str(tiny_data), policy_relabel=False, **TINY))
     out3 = gentle.relabel(data["ctx"], MeanModel(), agent.tae, agent.policy, cfg2)
@@ -203,7 +216,7 @@ def test_end_to_end_outputs_and_resume(tiny_data, tmp_path):
     (["--env", "cheetah"], "unknown task family 'cheetah'"),
     (["--n-train-tasks", "3"], "allows 4-10"), (["--objective", "mse"], "--objective 'mse'"),
     (["--context-data", "random"], "--context-data 'random'"),
-    (["--relabel-action", "max"], "--relabel-action 'max'"),
+    (["--relabel-action", "max"], "--relabel-action 'max': choose one of sample, mean, official"),
 ])
 def test_cli_errors(args, msg):
     p = subprocess.run([sys.executable, str(ROOT / "gentle.py"), *args], capture_output=True,
