@@ -1,10 +1,11 @@
 """FOCAL, CORRO and BOReL as task-representation learners on GENTLE's TD3+BC backbone.
 
 The GENTLE paper (Sec. 5, "Baselines") re-implements its three baselines on TD3+BC so that the
-comparison is about the task representation alone. This file does exactly that: the meta-policy,
-its losses and update (`gentle.GENTLE.update`), data loading, the meta-batch, both evaluation
-protocols, outputs, checkpoints and resume are gentle.py's, imported; only the context encoder
-and its loss change. Read next to `shared/reference/baselines.md` (cited as "spec §n").
+comparison is about the task representation alone. This file does exactly that: each method is
+a `gentle.Encoder` (infer, loss, prepare) put under gentle.py's `Agent` (the TD3+BC backbone and
+its update), and data loading, the meta-batch, Algorithm 2's loop without relabeling, both
+evaluation protocols, outputs, checkpoints and resume are gentle.py's, imported. Read next to
+`shared/reference/baselines.md` (cited as "spec §n").
 
     method                                   here                               spec
     FOCAL  (Li, Yang, Luo, ICLR 2021)        `focal_loss`, `FOCAL`              §1, §4
@@ -19,10 +20,10 @@ and its loss change. Read next to `shared/reference/baselines.md` (cited as "spe
            VAE, GRU over the context
 
 Shared by all three (spec §4): GENTLE's TD3+BC settings, latent size (5; 10 for hopper and
-walker), 256-transition real contexts (no relabeling: the agents have no `tae`), z detached into
+walker), 256-transition real contexts (no relabeling: `relabels` is False), z detached into
 actor and critics, the encoder stepped only by its own loss (Adam, lr 3e-4) once per TD3+BC step.
-Every choice the spec leaves open is listed, with its reason, in the README's "Paper <-> code"
-table; the code comments name them where they are made.
+Every choice the spec leaves open is listed, with its reason, in docs/paper_code.md; the code
+comments name them where they are made.
 
 Run: `python baselines.py --algo focal|corro|borel --env point_robot [--quick]`, with every flag
 of gentle.py; outputs go to runs/<env>/<algo>/<tag>/seed<k>/ exactly as gentle.py's.
@@ -30,12 +31,12 @@ of gentle.py; outputs go to runs/<env>/<algo>/<tag>/seed<k>/ exactly as gentle.p
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Annotated
 
 import numpy as np
 import torch
@@ -43,148 +44,167 @@ import torch.nn as nn
 import torch.nn.functional as F
 from tqdm import tqdm
 
+import bookkeeping as bk
 import envs
 import gentle
-from collect import parse_config, torch_save
 from gentle import context_of, mlp
 
 
 # ---------------------------------------------------------------------------------------------
-# Config: gentle.Config plus the baselines' own settings (official values, spec §1.2, §2, §3.1)
+# Config: gentle.py's shared settings plus the baselines' own (official values, spec §1.2-§3.1)
 # ---------------------------------------------------------------------------------------------
 @dataclass
-class BaselineConfig(gentle.Config):
-    algo: str = ""                  # focal | corro | borel (required)
-    relabel: bool = False           # the baselines learn from real context only (GENTLE §4.3 off)
-    # FOCAL (FOCAL-ICLR sac.py::z_loss)
-    focal_weight: float = 10.0      # z_loss_weight
-    # CORRO (train_contrastive.py, models/generative.py, relabel_model_config/*)
-    corro_negatives: str = "generative"  # 'generative' (CVAE) or 'reward_randomize'
-    corro_anchors: int = 64         # anchors per step (contrastive_batch_size)
-    corro_negs: int = 16            # negatives per anchor (n_negative_per_positive)
+class Method:
+    """Method and encoder schedule."""
+    algo: str = ""
+    """focal, corro or borel (required)"""
+    encoder_pretrain: int = 0
+    """steps of the encoder alone, then frozen (official CORRO, BOReL; 0: trained alongside RL)"""
+
+
+@dataclass
+class FOCALSettings:
+    """FOCAL (FOCAL-ICLR sac.py::z_loss)."""
+    focal_weight: float = 10.0
+    """z_loss_weight"""
+
+
+@dataclass
+class CORROSettings:
+    """CORRO (train_contrastive.py, models/generative.py, relabel_model_config/*)."""
+    corro_negatives: str = "generative"
+    """generative (a CVAE) or reward_randomize (r + N(0, std^2))"""
+    corro_anchors: int = 64
+    """anchors per step (contrastive_batch_size)"""
+    corro_negs: int = 16
+    """negatives per anchor (n_negative_per_positive)"""
     corro_temperature: float = 0.1
-    corro_hidden: int = 0           # E1: 2 hidden layers (0: 64; hopper, walker 128)
-    corro_reward_std: float = 0.5   # reward_randomize: r~ = r + N(0, std^2)
-    cvae_hidden: int = 0            # one hidden layer (0: 64; ant, hopper, walker 128)
-    cvae_latent: int = 0            # (0: 5; ant, hopper, walker 64)
-    cvae_beta: float = 0.2          # KL weight
+    """InfoNCE temperature"""
+    corro_hidden: Annotated[int, gentle.family_default("transition encoder width, 2 layers",
+                                                       "corro_hidden")] = 0
+    corro_reward_std: float = 0.5
+    """reward_randomize: r~ = r + N(0, std^2)"""
+    cvae_hidden: Annotated[int, gentle.family_default("CVAE width, one hidden layer",
+                                                      "cvae_hidden")] = 0
+    cvae_latent: Annotated[int, gentle.family_default("CVAE latent size", "cvae_latent")] = 0
+    cvae_beta: float = 0.2
+    """CVAE KL weight"""
     cvae_epochs: int = 100
+    """CVAE epochs (--quick: 20)"""
     cvae_batch: int = 128
-    # BOReL (models/encoder.py, models/decoder.py, vae_config/*)
-    borel_gru: int = 128            # GRU hidden size
-    borel_decoder_hidden: int = 32  # decoders: 2 hidden layers
+    """CVAE batch"""
+
+
+@dataclass
+class BOReLSettings:
+    """BOReL (models/encoder.py, models/decoder.py, vae_config/*)."""
+    borel_gru: int = 128
+    """GRU hidden size"""
+    borel_decoder_hidden: int = 32
+    """decoders' width, 2 hidden layers"""
     borel_kl_weight: float = 0.05
-    borel_elbo_terms: int = 16      # posteriors q_t decoded per context (0: all C+1, official)
-    # Encoder schedule (official CORRO: pretrained 200k steps, BOReL: 100 epochs, then frozen)
-    encoder_pretrain: int = 0       # steps of the encoder alone, then frozen (0: alongside RL)
+    """KL weight of the ELBO"""
+    borel_elbo_terms: int = 16
+    """posteriors q_t decoded per context (0: all C+1, official)"""
 
 
-QUICK = dict(cvae_epochs=20)        # on top of gentle.QUICK
-_BIG_CVAE = ("ant_dir", "hopper_params", "walker_params")  # CORRO's 128 / 64 CVAE (spec §2.3)
+@dataclass
+class BaselineConfig(gentle.Shared):
+    """gentle.py's shared settings (data, schedule, networks, TD3+BC, evaluation) plus the
+    method's. The baselines learn from real context only: no relabeling settings."""
+    method: Method = field(default_factory=Method)
+    focal: FOCALSettings = field(default_factory=FOCALSettings)
+    corro: CORROSettings = field(default_factory=CORROSettings)
+    borel: BOReLSettings = field(default_factory=BOReLSettings)
+
+
+QUICK = {**gentle.SHARED_QUICK, "cvae_epochs": 20}  # --quick (gentle.py's preset, smaller CVAE)
+
+
+def make_config(**values) -> BaselineConfig:
+    """A config from flat field values, e.g. make_config(algo="focal", iterations=10)."""
+    return gentle.make_config(BaselineConfig, **values)
 
 
 def resolve(cfg: BaselineConfig) -> BaselineConfig:
-    """gentle.resolve (family defaults, --quick, checks) plus the baselines' defaults and checks.
-    Idempotent: gentle.train resolves the result again."""
-    if cfg.algo not in AGENTS:
-        raise ValueError(f"--algo {cfg.algo!r}: choose one of {', '.join(AGENTS)}" if cfg.algo
+    """gentle.resolve_shared (family defaults, --quick, checks) plus the baselines' defaults
+    (envs.FamilyDefaults) and checks. Idempotent."""
+    algo = cfg.method.algo
+    if algo not in AGENTS:
+        raise ValueError(f"--algo {algo!r}: choose one of {', '.join(AGENTS)}" if algo
                          else f"--algo is required: choose one of {', '.join(AGENTS)}")
-    c = gentle.resolve(cfg)
-    if c.quick:
-        c = dataclasses.replace(c, **QUICK)
-    if c.relabel:
-        raise ValueError("--relabel: the baselines use real context only; GENTLE's relabeling "
-                         "is not part of FOCAL, CORRO or BOReL")
-    fam = envs.get_family(c.env)
-    dyn_varies = fam.hparams["use_next_obs"]
-    c.corro_hidden = c.corro_hidden or (128 if dyn_varies else 64)
-    c.cvae_hidden = c.cvae_hidden or (128 if c.env in _BIG_CVAE else 64)
-    c.cvae_latent = c.cvae_latent or (64 if c.env in _BIG_CVAE else 5)
-    if c.corro_negatives not in ("generative", "reward_randomize"):
-        raise ValueError(f"--corro-negatives {c.corro_negatives!r}: choose 'generative' or "
-                         f"'reward_randomize'")
-    if c.algo == "corro" and c.corro_negatives == "reward_randomize" and dyn_varies:
-        raise ValueError(f"--corro-negatives reward_randomize: {c.env} tasks differ in dynamics, "
-                         f"not in reward, and these negatives keep s'; use 'generative'")
-    for k in ("focal_weight", "corro_anchors", "corro_negs", "corro_temperature",
-              "corro_reward_std", "cvae_epochs", "cvae_batch", "borel_gru",
-              "borel_decoder_hidden"):
-        if getattr(c, k) <= 0:
-            raise ValueError(f"--{k.replace('_', '-')} must be positive, got {getattr(c, k)}")
-    for k in ("cvae_beta", "borel_kl_weight", "borel_elbo_terms", "encoder_pretrain"):
-        if getattr(c, k) < 0:
-            raise ValueError(f"--{k.replace('_', '-')} must be >= 0, got {getattr(c, k)}")
-    if c.context < 2:
-        raise ValueError(f"--context {c.context}: the baselines need at least 2 transitions "
-                         f"(FOCAL: two halves; CORRO: anchor and positive)")
+    c = gentle.resolve_shared(cfg, QUICK)
+    d = envs.get_family(c.run.env).defaults
+    k = c.corro
+    c = bk.replace(c, corro_hidden=k.corro_hidden or d.corro_hidden,
+                   cvae_hidden=k.cvae_hidden or d.cvae_hidden,
+                   cvae_latent=k.cvae_latent or d.cvae_latent)
+    if c.corro.corro_negatives not in ("generative", "reward_randomize"):
+        raise ValueError(f"--corro-negatives {c.corro.corro_negatives!r}: choose generative or "
+                         f"reward_randomize")
+    if algo == "corro" and c.corro.corro_negatives == "reward_randomize" and d.use_next_obs:
+        raise ValueError(f"--corro-negatives reward_randomize: {c.run.env} tasks differ in "
+                         f"dynamics, not in reward, and these negatives keep s'; use generative")
+    gentle._check(c, positive=("focal_weight", "corro_anchors", "corro_negs",
+                               "corro_temperature", "corro_reward_std", "cvae_epochs",
+                               "cvae_batch", "borel_gru", "borel_decoder_hidden"),
+                  nonneg=("cvae_beta", "borel_kl_weight", "borel_elbo_terms",
+                          "encoder_pretrain"))
+    if c.schedule.context < 2:
+        raise ValueError(f"--context {c.schedule.context}: the baselines need at least 2 "
+                         f"transitions (FOCAL: two halves; CORRO: anchor and positive)")
     return c
 
 
 # ---------------------------------------------------------------------------------------------
-# Shared: GENTLE's TD3+BC meta-policy under another encoder, and small pieces
+# Shared: the baselines' side of gentle.Encoder, and small pieces
 # ---------------------------------------------------------------------------------------------
-class Baseline(gentle.GENTLE):
-    """gentle.GENTLE with the TAE replaced by `self.encoder` (built by `make_encoder`), trained
-    by `context_loss`. `update` (TD3+BC, z detached), `act` and `state_dict` are GENTLE's.
-    There is no `tae` attribute, so gentle.train never relabels for a baseline."""
-    algo = "baseline"
+class BaselineEncoder(gentle.Encoder):
+    """gentle.Encoder for a baseline: `objective(ctx_batch, rows) -> (loss, z, logs)` is the
+    method's loss; `loss` is that objective, or nothing once the encoder is pretrained and
+    frozen (--encoder-pretrain); `prepare` runs the pretraining. No relabeling."""
 
-    def __init__(self, cfg: BaselineConfig, fam: envs.Family, device):
-        super().__init__(cfg, fam, device)      # policy, critics, targets and their optimisers
-        del self.tae, self.tae_opt
+    def __init__(self, cfg: BaselineConfig, fam: envs.Family):
+        super().__init__()
+        self.cfg, self.use_next_obs = cfg, fam.defaults.use_next_obs
         self.ctx_dim = fam.obs_dim * (2 if self.use_next_obs else 1) + fam.act_dim + 1
-        self.encoder = self.make_encoder(cfg, fam).to(device)
-        # GENTLE.update steps `tae_opt` on context_loss: here it is the encoder's optimiser
-        self.encoder_opt = self.tae_opt = gentle.adam(self.encoder.parameters(), cfg.lr)
 
-    def make_encoder(self, cfg, fam) -> nn.Module:
+    def objective(self, ctx_batch, rows):
         raise NotImplementedError
 
-    def encoder_loss(self, ctx_batch, rows):
-        """The method's representation loss on one context batch -> (loss, z [T, m])."""
-        raise NotImplementedError
+    def loss(self, ctx_batch, rows):
+        if self.cfg.method.encoder_pretrain:
+            z = self.infer(context_of(ctx_batch, self.use_next_obs))
+            return z.new_zeros(()), z, {}
+        return self.objective(ctx_batch, rows)
 
-    def context_loss(self, ctx_batch, rows):
-        """What GENTLE.update trains the encoder on: the method's loss, or nothing once the
-        encoder is pretrained and frozen (--encoder-pretrain)."""
-        if self.cfg.encoder_pretrain:
-            z = self.infer_z(context_of(ctx_batch, self.use_next_obs))
-            return z.new_zeros(()), z
-        return self.encoder_loss(ctx_batch, rows)
-
-    def prepare(self, data: dict, cache: bool = True):
+    def prepare(self, data: dict, opt):
         """--encoder-pretrain N: N steps of the encoder alone on real context batches (same
         meta-batch and context size as training), then frozen (official CORRO and BOReL)."""
         cfg, d = self.cfg, data["ctx"]
-        T = len(d.task_ids)
-        for _ in tqdm(range(cfg.encoder_pretrain), desc=f"{self.algo} encoder", unit="step",
-                      file=sys.stdout, dynamic_ncols=True, mininterval=2.0,
-                      disable=not cfg.encoder_pretrain):
-            rows = gentle.meta_batch_rows(cfg, T, self.device)
-            with self.autocast():
-                loss, _ = self.encoder_loss(d.sample(rows, cfg.context), rows)
-            self.encoder_opt.zero_grad(set_to_none=True)
+        n, T, dev = cfg.method.encoder_pretrain, len(d.task_ids), d.packed.device
+        autocast = lambda: torch.autocast(dev.type, torch.bfloat16,  # noqa: E731
+                                          enabled=cfg.run.bf16)
+        for _ in tqdm(range(n), desc=f"{cfg.method.algo} encoder", unit="step",
+                      file=sys.stdout, dynamic_ncols=True, mininterval=2.0, disable=not n):
+            rows = gentle.meta_batch_rows(cfg.schedule.meta_batch, T, dev)
+            with autocast():
+                loss = self.objective(d.sample(rows, cfg.schedule.context), rows)[0]
+            opt.zero_grad(set_to_none=True)
             loss.backward()
-            self.encoder_opt.step()
-        if cfg.encoder_pretrain:
-            print(f"[{self.algo}] encoder pretrained for {cfg.encoder_pretrain} steps "
+            opt.step()
+        if n:
+            print(f"[{cfg.method.algo}] encoder pretrained for {n} steps "
                   f"(final loss {loss.item():.4g}), then frozen")
 
-    @torch.no_grad()
-    def infer_z(self, ctx):                                 # [T, C, d] -> [T, m]
-        return self.encoder(ctx)
 
-    def modules(self):
-        return {"encoder": self.encoder, "encoder_opt": self.encoder_opt, **self.rl_modules()}
-
-
-class PooledEncoder(nn.Module):
+class PooledEncoder(BaselineEncoder):
     """Per-transition MLP, then tanh (FOCAL) or L2 normalisation (CORRO), mean-pooled over the
     context: ctx [..., C, d] -> z [..., m]."""
 
-    def __init__(self, d_in, hidden, latent, layers, out: str):
-        super().__init__()
-        self.net, self.out = mlp(d_in, hidden, latent, layers), out
+    def __init__(self, cfg, fam, hidden, layers, out: str):
+        super().__init__(cfg, fam)
+        self.net, self.out = mlp(self.ctx_dim, hidden, cfg.nets.latent, layers), out
 
     def embed(self, x):                                     # [..., d] -> [..., m]
         e = self.net(x)
@@ -192,6 +212,10 @@ class PooledEncoder(nn.Module):
 
     def forward(self, ctx):                                 # [..., C, d] -> [..., m]
         return self.embed(ctx).mean(dim=-2)
+
+    @torch.no_grad()
+    def infer(self, ctx):
+        return self(ctx)
 
 
 def gauss_kl(mu_q, logvar_q, mu_p, logvar_p):
@@ -224,23 +248,22 @@ def focal_loss(z, labels, weight: float = 10.0):
     return weight * (pos + neg)
 
 
-class FOCAL(Baseline):
+class FOCAL(PooledEncoder):
     """Encoder: GENTLE's TAE encoder (3 x hidden MLP, tanh, mean over the context; FOCAL's is
     3 x 200 with tanh). Positive pairs (spec §4, fix (b)): the harness draws each training task
     once per meta-batch, so each task's context batch is split into two disjoint halves, giving
     two embeddings per task: T positive pairs and 4 * C(T, 2) negative pairs per step. The
     policy's z is the mean of the two, i.e. the encoding of the whole context batch."""
-    algo = "focal"
 
-    def make_encoder(self, cfg, fam):
-        return PooledEncoder(self.ctx_dim, cfg.hidden, cfg.latent, 3, "tanh")
+    def __init__(self, cfg, fam):
+        super().__init__(cfg, fam, cfg.nets.hidden, 3, "tanh")
 
-    def encoder_loss(self, ctx_batch, rows):
+    def objective(self, ctx_batch, rows):
         ctx = context_of(ctx_batch, self.use_next_obs)                    # [T, C, d]
         h = ctx.shape[1] // 2
-        z2 = self.encoder(torch.stack([ctx[:, :h], ctx[:, h:2 * h]]))     # [2, T, m]
-        loss = focal_loss(z2.flatten(0, 1), torch.cat([rows, rows]), self.cfg.focal_weight)
-        return loss, z2.mean(0)
+        z2 = self(torch.stack([ctx[:, :h], ctx[:, h:2 * h]]))             # [2, T, m]
+        loss = focal_loss(z2.flatten(0, 1), torch.cat([rows, rows]), self.cfg.focal.focal_weight)
+        return loss, z2.mean(0), {}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -279,7 +302,7 @@ class CVAE(nn.Module):
         return self.dec(torch.cat([x[..., None, :].expand(*u.shape[:-1], -1), u], -1))
 
 
-def fit_cvae(data: gentle.TaskData, use_next_obs: bool, cfg: BaselineConfig) -> CVAE:
+def fit_cvae(data: gentle.TaskData, use_next_obs: bool, cfg: CORROSettings, lr: float) -> CVAE:
     """Fit on every transition of the training tasks' encoder data (and nothing else: the
     official script also read the test tasks, spec §2.5). Adam, `cvae_epochs` shuffled passes."""
     dev = data.packed.device
@@ -288,7 +311,7 @@ def fit_cvae(data: gentle.TaskData, use_next_obs: bool, cfg: BaselineConfig) -> 
     x, y = torch.cat([b["obs"], b["act"]], -1), outcome(b, use_next_obs)
     model = CVAE(data.obs.shape[-1], data.act.shape[-1], y.shape[-1], cfg.cvae_hidden,
                  cfg.cvae_latent).to(dev)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    opt = torch.optim.Adam(model.parameters(), lr=lr)
     for _ in range(cfg.cvae_epochs):
         perm = torch.randperm(len(x), device=dev)
         for i in range(0, len(x), cfg.cvae_batch):
@@ -330,7 +353,7 @@ def negative_gap(cvae: CVAE, data: gentle.TaskData, n: int = 500, k: int = 16) -
     """How far the generative negatives' rewards r~ fall from the anchor's own reward r, over
     n anchors per training task: mean |r~ - r| and the std of the k draws at one (s, a). A
     generator that has learned p(r | s, a) of a single task (expert data reveal the task
-    through (s, a)) gives negatives that are near-copies of the positive (README, CORRO)."""
+    through (s, a)) gives negatives that are near-copies of the positive (docs/baselines.md, CORRO)."""
     rows = torch.arange(len(data.task_ids), device=data.packed.device)
     b = data.gather(rows, data.index(rows, n))                              # [T, n, .]
     r_neg = cvae.sample(torch.cat([b["obs"], b["act"]], -1), k)[..., 0]    # [T, n, k]
@@ -346,73 +369,69 @@ def infonce(q, key, neg, temperature: float):
     return F.cross_entropy(logits, torch.zeros(len(q), dtype=torch.long, device=q.device))
 
 
-class CORRO(Baseline):
+class CORRO(PooledEncoder):
     """Transition encoder E1 (s, a, r[, s']) -> unit vector in R^m: MLP 2 x corro_hidden.
     Per step: `corro_anchors` anchors (a task of the meta-batch, then a transition of its context
     batch, both uniform), the positive another transition of the same context batch, and
     `corro_negs` negatives per anchor from `corro_negatives`; loss `infonce`. Task embedding:
     the mean of the unit transition embeddings (spec §4 CORRO option (b))."""
-    algo = "corro"
 
-    def __init__(self, cfg, fam, device):
-        super().__init__(cfg, fam, device)
-        self.cvae = None
-        if cfg.corro_negatives == "generative":             # fitted (or loaded) by `prepare`
+    def __init__(self, cfg, fam):
+        super().__init__(cfg, fam, cfg.corro.corro_hidden, 2, "l2")
+        k = cfg.corro
+        self.cvae = None  # fitted (or loaded) by `prepare`; part of the state, frozen
+        if k.corro_negatives == "generative":
             y_dim = 1 + (fam.obs_dim if self.use_next_obs else 0)
-            self.cvae = CVAE(fam.obs_dim, fam.act_dim, y_dim, cfg.cvae_hidden,
-                             cfg.cvae_latent).to(device).requires_grad_(False).eval()
-
-    def make_encoder(self, cfg, fam):
-        return PooledEncoder(self.ctx_dim, cfg.corro_hidden, cfg.latent, 2, "l2")
+            self.cvae = CVAE(fam.obs_dim, fam.act_dim, y_dim, k.cvae_hidden,
+                             k.cvae_latent).requires_grad_(False).eval()
 
     def cvae_path(self, data: gentle.TaskData) -> Path:
-        c = self.cfg
-        return Path(c.data_dir) / c.env / (
-            f"corro_cvae_{c.context_data}_{gentle.fingerprint(data)}_seed{c.seed}_"
-            f"tasks{len(data.task_ids)}_h{c.cvae_hidden}_"
-            f"z{c.cvae_latent}_beta{c.cvae_beta:g}_ep{c.cvae_epochs}_bs{c.cvae_batch}_"
-            f"lr{c.lr:g}.pt")
+        c, k = self.cfg, self.cfg.corro
+        return Path(c.run.data_dir) / c.run.env / (
+            f"corro_cvae_{c.data.context_data}_{bk.fingerprint(data.packed)}_seed{c.run.seed}_"
+            f"tasks{len(data.task_ids)}_h{k.cvae_hidden}_"
+            f"z{k.cvae_latent}_beta{k.cvae_beta:g}_ep{k.cvae_epochs}_bs{k.cvae_batch}_"
+            f"lr{c.nets.lr:g}.pt")
 
-    def prepare(self, data: dict, cache: bool = True):
+    def prepare(self, data: dict, opt, cache: bool = True):
         """Fit the CVAE on the training tasks' encoder data, cached under data_dir (like the
-        dynamics models); it is also part of state_dict, so a checkpoint is self-contained."""
+        dynamics models); it is also part of state_dict, so a checkpoint is self-contained.
+        Then the encoder pretraining, if any."""
         if self.cvae is None:
-            return super().prepare(data, cache)
+            return super().prepare(data, opt)
+        k, dev = self.cfg.corro, data["ctx"].packed.device
         path = self.cvae_path(data["ctx"])
         if cache and path.exists():
-            self.cvae.load_state_dict(torch.load(path, map_location=self.device))
+            self.cvae.load_state_dict(torch.load(path, map_location=dev))
         else:
             t0 = time.time()
-            model = fit_cvae(data["ctx"], self.use_next_obs, self.cfg)
+            model = fit_cvae(data["ctx"], self.use_next_obs, k, self.cfg.nets.lr)
             self.cvae.load_state_dict(model.state_dict())
             if cache:
-                torch_save(path, model.state_dict())
-            print(f"[corro] CVAE: {self.cfg.cvae_epochs} epochs, {time.time() - t0:.0f} s, "
+                bk.torch_save(path, model.state_dict())
+            print(f"[corro] CVAE: {k.cvae_epochs} epochs, {time.time() - t0:.0f} s, "
                   f"final loss {model.final_loss:.4g}" + (f" -> {path}" if cache else ""))
         gap = negative_gap(self.cvae, data["ctx"])
         print(f"[corro] CVAE negatives: mean |r~ - r| {gap['mean_abs_gap']:.3f}, std at a fixed "
               f"(s, a) {gap['std_at_sa']:.3f} (reward_randomize: "
-              f"{self.cfg.corro_reward_std * math.sqrt(2 / math.pi):.3f}, "
-              f"{self.cfg.corro_reward_std:.3f})")
-        super().prepare(data, cache)
+              f"{k.corro_reward_std * math.sqrt(2 / math.pi):.3f}, "
+              f"{k.corro_reward_std:.3f})")
+        super().prepare(data, opt)
 
-    def encoder_loss(self, ctx_batch, rows):
-        cfg, dev = self.cfg, self.device
-        emb = self.encoder.embed(context_of(ctx_batch, self.use_next_obs))  # [T, C, m] unit
+    def objective(self, ctx_batch, rows):
+        k = self.cfg.corro
+        emb = self.embed(context_of(ctx_batch, self.use_next_obs))         # [T, C, m] unit
         T, C = emb.shape[:2]
-        n = cfg.corro_anchors
+        dev, n = emb.device, k.corro_anchors
         task = torch.randint(T, (n,), device=dev)                          # [n]
         i = torch.randint(C, (n,), device=dev)
         j = (i + torch.randint(1, C, (n,), device=dev)) % C                # positive: j != i
-        anchor = {k: ctx_batch[k][task, i] for k in ("obs", "act", "rew", "next_obs")}
-        neg = corro_negatives(anchor, cfg.corro_negs, cfg.corro_negatives, self.use_next_obs,
-                              self.cvae, cfg.corro_reward_std)             # [n, K, .]
-        e_neg = self.encoder.embed(context_of(neg, self.use_next_obs))     # [n, K, m]
-        loss = infonce(emb[task, i], emb[task, j], e_neg, cfg.corro_temperature)
-        return loss, emb.mean(1)
-
-    def modules(self):
-        return {**super().modules(), **({"cvae": self.cvae} if self.cvae is not None else {})}
+        anchor = {key: ctx_batch[key][task, i] for key in ("obs", "act", "rew", "next_obs")}
+        neg = corro_negatives(anchor, k.corro_negs, k.corro_negatives, self.use_next_obs,
+                              self.cvae, k.corro_reward_std)               # [n, K, .]
+        e_neg = self.embed(context_of(neg, self.use_next_obs))             # [n, K, m]
+        loss = infonce(emb[task, i], emb[task, j], e_neg, k.corro_temperature)
+        return loss, emb.mean(1), {}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -525,36 +544,29 @@ def borel_elbo(enc: BeliefEncoder, dec: BeliefDecoder, b: dict, use_next_obs: bo
     return loss, mu[:, -1], parts
 
 
-class BOReLVAE(nn.Module):
-    """The belief encoder and the decoders, one module so one Adam steps them all."""
-
-    def __init__(self, obs_dim, act_dim, latent, cfg: BaselineConfig, use_next_obs):
-        super().__init__()
-        self.enc = BeliefEncoder(obs_dim, act_dim, latent, cfg.borel_gru, use_next_obs)
-        self.dec = BeliefDecoder(obs_dim, act_dim, latent, cfg.borel_decoder_hidden,
-                                 use_next_obs)
-
-
-class BOReL(Baseline):
-    """The VAE above, trained on the harness's context batches (one Adam over encoder and
-    decoders). The policy's z is the mean mu_C of the posterior after the whole context
+class BOReL(BaselineEncoder):
+    """The belief encoder and the decoders above, trained on the harness's context batches
+    (one module, so one Adam steps encoder and decoders). The policy's z is the mean mu_C of the posterior after the whole context
     (spec §4 BOReL option (b)), at training and in both protocols alike. No reward relabelling.
     The GRU is trained on `context`-long sequences (256) and evaluated on the protocols' 200-600
     (point_robot: 20-600): a length shift the other encoders, being averages, do not have."""
-    algo = "borel"
 
-    def make_encoder(self, cfg, fam):
-        return BOReLVAE(fam.obs_dim, fam.act_dim, cfg.latent, cfg, self.use_next_obs)
+    def __init__(self, cfg, fam):
+        super().__init__(cfg, fam)
+        b, m = cfg.borel, cfg.nets.latent
+        self.enc = BeliefEncoder(fam.obs_dim, fam.act_dim, m, b.borel_gru, self.use_next_obs)
+        self.dec = BeliefDecoder(fam.obs_dim, fam.act_dim, m, b.borel_decoder_hidden,
+                                 self.use_next_obs)
 
     @torch.no_grad()
-    def infer_z(self, ctx):                                 # [T, C, d] -> [T, m]
-        return self.encoder.enc(ctx)[0][:, -1]
+    def infer(self, ctx):                                   # [T, C, d] -> [T, m]
+        return self.enc(ctx)[0][:, -1]
 
-    def encoder_loss(self, ctx_batch, rows):
-        loss, z, _ = borel_elbo(self.encoder.enc, self.encoder.dec, ctx_batch,
-                                self.use_next_obs, self.cfg.borel_kl_weight,
-                                self.cfg.borel_elbo_terms)
-        return loss, z
+    def objective(self, ctx_batch, rows):
+        b = self.cfg.borel
+        loss, z, _ = borel_elbo(self.enc, self.dec, ctx_batch, self.use_next_obs,
+                                b.borel_kl_weight, b.borel_elbo_terms)
+        return loss, z, {}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -563,40 +575,45 @@ class BOReL(Baseline):
 AGENTS = {"focal": FOCAL, "corro": CORRO, "borel": BOReL}
 
 
-def train(cfg: BaselineConfig, _interrupt_at: int | None = None) -> dict:
+def make_agent(cfg: BaselineConfig, fam: envs.Family, device) -> gentle.Agent:
+    """The --algo encoder under gentle.py's TD3+BC backbone."""
+    return gentle.Agent(cfg.method.algo, AGENTS[cfg.method.algo](cfg, fam), cfg, fam, device)
+
+
+def train(cfg: BaselineConfig) -> dict:
     """gentle.train (Algorithm 2 without relabeling) with the --algo agent. Returns final.json."""
-    cfg = resolve(cfg)
-    return gentle.train(cfg, AGENTS[cfg.algo], _interrupt_at=_interrupt_at)
+    return gentle.train(cfg, make_agent, resolve)
 
 
 def bench(algo: str, family: str, seconds: float = 10.0, device="cpu",
           bf16: bool = False) -> float:
     """Gradient steps/s of one baseline update at the official sizes (meta-batch 10 x 256),
     on synthetic data (CORRO's CVAE fitted for one epoch, not cached)."""
-    cfg = resolve(BaselineConfig(algo=algo, env=family, device=device, cvae_epochs=1, bf16=bf16))
-    fam, dev = envs.get_family(family), torch.device(device)
-    m = np.zeros(fam.obs_dim, np.float32)
-    data = gentle.TaskData(gentle.synthetic_data(family), fam.train_ids, m, m + 1, dev, True)
-    agent = AGENTS[algo](cfg, fam, dev)
-    agent.prepare({"ctx": data}, cache=False)
-    T = len(fam.train_ids)
-    mb = min(cfg.meta_batch, T)
+    cfg = resolve(make_config(algo=algo, env=family, device=device, cvae_epochs=1, bf16=bf16))
+    dev = torch.device(device)
+    fam, data, agent = gentle.bench_setup(cfg, make_agent, dev)
+    if algo == "corro":
+        agent.encoder.prepare({"ctx": data}, agent.encoder_opt, cache=False)
+    T, sch = len(fam.train_ids), cfg.schedule
 
     def step():
-        rows = gentle.meta_batch_rows(cfg, T, dev)
-        agent.update(data.sample(rows, cfg.batch), data.sample(rows, cfg.context), rows)
+        rows = gentle.meta_batch_rows(sch.meta_batch, T, dev)
+        agent.update(data.sample(rows, sch.batch), data.sample(rows, sch.context), rows)
 
-    rate = gentle.steps_per_second(step, seconds)
-    print(f"{algo} {family}: {rate:.1f} gradient steps/s (meta-batch {mb} x {cfg.batch}, "
-          f"nets 3x{cfg.hidden}, {torch.get_num_threads()} threads, {device}"
+    rate = bk.steps_per_second(step, seconds)
+    print(f"{algo} {family}: {rate:.1f} gradient steps/s (meta-batch {min(sch.meta_batch, T)} "
+          f"x {sch.batch}, nets 3x{cfg.nets.hidden}, {torch.get_num_threads()} threads, {device}"
           f"{', bf16' if bf16 else ''})")
     return rate
 
 
-def main(cfg: BaselineConfig):
-    gentle.main(cfg, train_fn=train, bench_fn=lambda family, **kw: bench(cfg.algo, family, **kw))
+def main(argv=None):
+    """`python baselines.py --algo A [options]`: every option is checked before any work."""
+    cfg = bk.cli(BaselineConfig, argv, description="FOCAL, CORRO and BOReL on GENTLE's TD3+BC "
+                 "(--algo focal|corro|borel).", checks=resolve, presets={"quick": QUICK})
+    gentle.run_cli(cfg, train_fn=train,
+                   bench_fn=lambda family, **kw: bench(cfg.method.algo, family, **kw))
 
 
 if __name__ == "__main__":
-    main(parse_config(BaselineConfig, description="FOCAL, CORRO and BOReL on GENTLE's TD3+BC "
-                      "(--algo focal|corro|borel).", checks=resolve))
+    main()

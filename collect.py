@@ -9,7 +9,7 @@ follows the official pipeline (LAMDA-RL/GENTLE @ ba064e9):
     task (point_robot, cheetah_dir) or 50 (others). Table 4's `medium` / `mixed` data come from
     earlier checkpoints (see `make_datasets`).
 
-What is different here (README, "Paper <-> code"): all tasks train in ONE process as one batched
+What is different here (docs/paper_code.md): all tasks train in ONE process as one batched
 SAC: every weight is [tasks, in, out] (`BatchedMLP`, batched matmuls), the envs step in lock-step
 (`envs.TaskVecEnv`) and one optimiser step updates every task. Each task's loss is averaged over
 its own batch and the task losses are summed, so every task follows exactly its own SAC gradient.
@@ -35,12 +35,10 @@ Run: `python collect.py --env point_robot` (CPU preset, < 10 min here) or
 
 from __future__ import annotations
 
-import argparse
 import copy
 import dataclasses
 import json
 import math
-import os
 import sys
 import time
 from dataclasses import dataclass
@@ -52,7 +50,9 @@ import torch.nn as nn
 import torch.nn.functional as F
 from tqdm import tqdm
 
+import bookkeeping as bk
 import envs
+from bookkeeping import atomic_write, save_json, set_seed, torch_save
 
 DATA_KINDS = ("expert", "medium", "mixed")
 FORMAT_VERSION = 1
@@ -84,7 +84,7 @@ class SACConfig:
 
 
 # CPU presets: smaller nets and budgets that fit this 2-core machine. Every field not listed
-# keeps the official value. Measured outcomes are in the README.
+# keeps the official value. Measured outcomes are in docs/datasets.md.
 CPU_PRESETS: dict[str, dict] = {
     "point_robot": dict(hidden=64, batch=256, lr=1e-3, steps=24_000, seed_steps=1000,
                         capacity=24_000, eval_every=1000, eval_episodes=10),
@@ -118,59 +118,6 @@ class CollectConfig:
     checkpoint_every: int = 0       # env steps between resumable checkpoints (0: eval_every)
     threads: int = 0                # torch CPU threads (0: torch default)
     bench: bool = False             # print batched vs sequential SAC update rates and exit
-
-
-# ---------------------------------------------------------------------------------------------
-# Small shared plumbing (imported by gentle.py and baselines.py)
-# ---------------------------------------------------------------------------------------------
-def set_seed(seed: int):
-    """Seed python, numpy and torch (and CUDA when present)."""
-    import random
-    random.seed(seed)
-    np.random.seed(seed)
-    torch.manual_seed(seed)
-
-
-def atomic_write(path: Path, write):
-    """Call write(tmp_path) then rename onto `path`: readers never see a half-written file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-
-
-def save_json(path: Path, obj):
-    atomic_write(path, lambda p: p.write_text(json.dumps(obj, indent=1)))
-
-
-def torch_save(path: Path, obj):
-    atomic_write(path, lambda p: torch.save(obj, p))
-
-
-def parse_config(cls, argv=None, description: str = "", checks=None):
-    """argparse built from a config dataclass: one typed `--field-name` per field, with the
-    field's default. `checks(cfg)` may raise ValueError; the message is printed, exit code 2."""
-    p = argparse.ArgumentParser(description=description,
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    for f in dataclasses.fields(cls):
-        flag = "--" + f.name.replace("_", "-")
-        if f.type in ("bool", bool):
-            p.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default)
-        else:
-            typ = {"int": int, "float": float, "str": str}.get(f.type, f.type)
-            p.add_argument(flag, type=typ, default=f.default, metavar=f.name.upper())
-    cfg = cls(**vars(p.parse_args(argv)))
-    if checks is not None:
-        try:
-            checks(cfg)
-        except ValueError as e:
-            p.error(str(e))
-    return cfg
 
 
 # ---------------------------------------------------------------------------------------------
@@ -560,8 +507,9 @@ def check_config(cfg: CollectConfig):
         if k not in DATA_KINDS:
             raise ValueError(f"unknown dataset kind {k!r} in --kinds; choose from "
                              f"{', '.join(DATA_KINDS)}")
-    if cfg.steps < 0 or cfg.n_trajectories < 0 or cfg.checkpoint_every < 0:
-        raise ValueError("--steps, --n-trajectories and --checkpoint-every must be >= 0")
+    for k in ("seed", "steps", "n_trajectories", "checkpoint_every", "threads"):
+        if getattr(cfg, k) < 0:
+            raise ValueError(f"--{k.replace('_', '-')} {getattr(cfg, k)}: must be >= 0")
     if cfg.device.startswith("cuda") and not torch.cuda.is_available():
         raise ValueError(f"--device {cfg.device}: CUDA is not available on this machine")
     if not (cfg.device == "cpu" or cfg.device.startswith("cuda")):
@@ -572,10 +520,10 @@ def _run_key(cfg: CollectConfig, sac: SACConfig) -> dict:
     return {"env": cfg.env, "seed": cfg.seed, "sac": dataclasses.asdict(sac)}
 
 
-def train_experts(cfg: CollectConfig, _interrupt_at: int | None = None) -> Path:
+def train_experts(cfg: CollectConfig) -> Path:
     """Train one SAC expert per task (all tasks batched). Resumes from `sac/ckpt.pt` when it
     exists. Writes `sac/actor_step{N}.pt` snapshots with their evaluation returns at every
-    evaluation, and returns the run folder. `_interrupt_at` (tests) simulates a kill."""
+    evaluation, and returns the run folder."""
     fam = envs.get_family(cfg.env)
     sac_cfg = resolved_sac(cfg)
     run = Path(cfg.data_dir) / cfg.env / "sac"
@@ -595,7 +543,7 @@ def train_experts(cfg: CollectConfig, _interrupt_at: int | None = None) -> Path:
     if ckpt_path.exists():
         ck = torch.load(ckpt_path, weights_only=False)
         if ck["key"] != key:
-            raise ValueError(f"{ckpt_path} was written with other settings "
+            raise bk.UserError(f"{ckpt_path} was written with other settings "
                              f"({ck['key']}); use another --data-dir or delete {run}")
         if ck["step"] >= sac_cfg.steps:
             summarize(ck["history"])
@@ -630,8 +578,6 @@ def train_experts(cfg: CollectConfig, _interrupt_at: int | None = None) -> Path:
                unit="step", dynamic_ncols=True, file=sys.stdout, mininterval=2.0)
     info = {}
     while step < sac_cfg.steps:
-        if _interrupt_at is not None and step == _interrupt_at:
-            raise KeyboardInterrupt(f"simulated kill at step {step}")
         if step < sac_cfg.seed_steps:
             act = rng.uniform(-1.0, 1.0, (n, fam.act_dim))
         else:
@@ -714,7 +660,7 @@ def make_datasets(cfg: CollectConfig, run: Path) -> list[Path]:
     sac_cfg = resolved_sac(cfg)
     ck = torch.load(run / "ckpt.pt", weights_only=False)
     history = ck["history"]
-    n_traj = cfg.n_trajectories or fam.hparams["n_trajectories"]
+    n_traj = cfg.n_trajectories or fam.defaults.n_trajectories
     written = []
     for kind in cfg.kinds.split(","):
         npz, side = dataset_paths(cfg.data_dir, cfg.env, kind)
@@ -795,7 +741,10 @@ def bench(n_tasks=10, obs_dim=20, act_dim=6, hidden=256, batch=256, seconds=8.0)
 
 
 # ---------------------------------------------------------------------------------------------
-def main(cfg: CollectConfig):
+def main(argv=None):
+    """`python collect.py [options]`: every option is checked before any work starts."""
+    cfg = bk.cli(CollectConfig, argv, description="Train SAC experts and write the offline "
+                 "datasets of one GENTLE task family.", checks=check_config)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     if cfg.bench:
@@ -803,11 +752,13 @@ def main(cfg: CollectConfig):
         bench(n_tasks=20, obs_dim=2, act_dim=2, hidden=64)  # the point_robot CPU preset
         return
     t0 = time.time()
-    run = train_experts(cfg)
-    make_datasets(cfg, run)
+    try:
+        run = train_experts(cfg)
+        make_datasets(cfg, run)
+    except (DatasetError, bk.UserError) as e:
+        bk.fail(str(e))
     print(f"[collect] {cfg.env}: done in {time.time() - t0:.0f} s")
 
 
 if __name__ == "__main__":
-    main(parse_config(CollectConfig, description="Train SAC experts and write the offline "
-                      "datasets of one GENTLE task family.", checks=check_config))
+    main()

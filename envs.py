@@ -22,7 +22,7 @@ Conventions shared by every family (and relied on by collect.py / gentle.py / ba
     A fall is a termination, the time limit is a truncation. Observations are float32 and raw
     (not normalised: the offline pipeline normalises with dataset statistics, as officially).
   * MuJoCo families are gymnasium's v5 envs with the official observation, reward, termination
-    and (hopper/walker) time step put back. Deliberate differences: README, "Paper <-> code".
+    and (hopper/walker) time step put back. Deliberate differences: docs/paper_code.md.
 
 Run `python envs.py --env NAME [--json] [--task ID]` to print a family's task table.
 """
@@ -348,6 +348,25 @@ class WalkerParamsEnv(_RandParamsMixin, Walker2dEnv):
 # Family registry (one place for ids, splits, sizes and the official per-family settings)
 # ---------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
+class FamilyDefaults:
+    """Per-family defaults of every script, typed, in one place (official configs/<env>.json
+    over configs/default.py, official_gentle_code.md section 9; the baselines' from
+    shared/reference/baselines.md). A config field set to 0 or "" takes its family's value here;
+    `--help` shows the values through `describe`."""
+    n_trajectories: int = 50        # dataset episodes per task (collect.py)
+    net_size: int = 256             # width of every network (gentle.py, baselines.py: --hidden)
+    latent_dim: int = 5             # task representation size (--latent)
+    use_next_obs: bool = False      # s' in the context and reconstructed (dynamics vary)
+    discount: float = 0.99          # TD3+BC discount (--discount)
+    meta_batch: int = 10            # tasks per gradient step (--meta-batch)
+    n_aug_neg_tasks: int = 3        # other-task share of the probing data: K1:K2 = 1:n (--ratio)
+    online_context: int = 200       # one-shot protocol: online transitions per task
+    corro_hidden: int = 64          # CORRO transition encoder width (--corro-hidden)
+    cvae_hidden: int = 64           # CORRO's CVAE width (--cvae-hidden)
+    cvae_latent: int = 5            # CORRO's CVAE latent size (--cvae-latent)
+
+
+@dataclass(frozen=True)
 class Family:
     name: str
     gym_id: str
@@ -357,8 +376,7 @@ class Family:
     act_dim: int
     max_steps: int
     n_tasks: int = 20
-    # Official per-family settings (official_gentle_code.md section 9) used by later stages.
-    hparams: dict = field(default_factory=dict)
+    defaults: FamilyDefaults = FamilyDefaults()
 
     @property
     def tasks(self) -> list[dict]:
@@ -384,27 +402,39 @@ class Family:
         return self.env_cls(task=task, **kwargs)
 
 
-_COMMON = dict(n_trajectories=50, net_size=256, latent_dim=5, use_next_obs=False,
-               discount=0.99, meta_batch=10, n_aug_neg_tasks=3, online_context=200)
+_D = FamilyDefaults
+# dynamics vary: s' in the context, latent 10, CORRO's wider encoder and CVAE
+_DYNAMICS = dict(latent_dim=10, use_next_obs=True, corro_hidden=128, cvae_hidden=128,
+                 cvae_latent=64)
 
 FAMILIES: dict[str, Family] = {f.name: f for f in [
     Family("point_robot", "gentle/PointRobot-v0", PointRobotEnv, point_robot_tasks, 2, 2, 20,
-           hparams={**_COMMON, "n_trajectories": 100, "net_size": 64, "discount": 0.9,
-                    "online_context": 20}),
+           defaults=_D(n_trajectories=100, net_size=64, discount=0.9, online_context=20)),
     Family("ant_dir", "gentle/AntDir-v0", AntDirEnv, ant_dir_tasks, 27, 8, 200,
-           hparams=dict(_COMMON)),
-    Family("cheetah_vel", "gentle/CheetahVel-v0", CheetahVelEnv, cheetah_vel_tasks, 20, 6, 200,
-           hparams=dict(_COMMON)),
+           defaults=_D(cvae_hidden=128, cvae_latent=64)),
+    Family("cheetah_vel", "gentle/CheetahVel-v0", CheetahVelEnv, cheetah_vel_tasks, 20, 6, 200),
     Family("cheetah_dir", "gentle/CheetahDir-v0", CheetahDirEnv, cheetah_dir_tasks, 20, 6, 200,
-           n_tasks=2, hparams={**_COMMON, "n_trajectories": 100, "meta_batch": 4,
-                               "n_aug_neg_tasks": 1}),
+           n_tasks=2, defaults=_D(n_trajectories=100, meta_batch=4, n_aug_neg_tasks=1)),
     Family("hopper_params", "gentle/HopperParams-v0", HopperParamsEnv,
            lambda: rand_params_tasks(nbody=5, nv=6, ngeom=5), 11, 3, 200,
-           hparams={**_COMMON, "latent_dim": 10, "use_next_obs": True}),
+           defaults=_D(**_DYNAMICS)),
     Family("walker_params", "gentle/WalkerParams-v0", WalkerParamsEnv,
            lambda: rand_params_tasks(nbody=8, nv=9, ngeom=8), 17, 6, 200,
-           hparams={**_COMMON, "latent_dim": 10, "use_next_obs": True}),
+           defaults=_D(**_DYNAMICS)),
 ]}
+
+
+def describe(name: str, fmt=str) -> str:
+    """A FamilyDefaults field over the families, for --help: e.g. describe("discount") ->
+    "0.99; 0.9 for point_robot"."""
+    vals = {f: getattr(fam.defaults, name) for f, fam in FAMILIES.items()}
+    common = max(vals.values(), key=list(vals.values()).count)  # ties: the first family's
+    other: dict = {}
+    for f, v in vals.items():
+        if v != common:
+            other.setdefault(v, []).append(f)
+    return "; ".join([fmt(common)] + [f"{fmt(v)} for {', '.join(fs)}" for v, fs in other.items()])
+
 
 _TASKS: dict[str, list] = {}
 

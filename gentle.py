@@ -1,116 +1,223 @@
 """GENTLE: Task Auto-Encoder, relabeling (Algorithm 1) and meta-training (Algorithm 2).
 
 Zhou, Gao, Zhang, Yu. "Generalizable Task Representation Learning for Offline Meta-Reinforcement
-Learning with Data Limitations", AAAI 2024. Read next to Sections 4.1-4.4 of the paper.
+Learning with Data Limitations", AAAI 2024. Read next to Section 4 of the paper.
 
-    paper                                  here
-    Sec. 4.1-4.2, Eq. (4)  TAE             `TAE` (encoder + decoder), `tae_loss`
-    Sec. 4.3, Alg. 1       relabeling      `relabel`
-    Sec. 4.4, Alg. 2       meta-training   `GENTLE.update` (one gradient step), `train`
-    Sec. 3.2               TD3+BC          `td3bc_losses`
-    Sec. 5                 protocols       `evaluate` (given-context and one-shot), shared with
-                                           baselines.py
-    Alg. 2 line 1          dynamics models `Dynamics` (7-member ensemble per training task)
+    paper                                   here
+    Sec. 4.1-4.2, Eq. (4)  TAE              `TAE` (encoder + decoder), `tae_loss`
+    Sec. 4.3, Alg. 1       relabeling       `relabel`
+    Sec. 4.4, Alg. 2       meta-training    `meta_train` (the loop), `sample_context`,
+                                            `Agent.update` (one gradient step)
+    Alg. 2, line 1         dynamics models  `Dynamics`, `train_dynamics` (7 members per task)
+    Sec. 3.2               TD3+BC backbone  `TD3BC`, `td3bc_critic_loss`, `td3bc_actor_loss`
+    Sec. 5                 protocols        `evaluate` (given-context and one-shot)
+
+An agent is the TD3+BC backbone plus a task encoder (`Agent`). Every encoder implements the one
+`Encoder` interface: GENTLE's `TAE` here, FOCAL, CORRO and BOReL in baselines.py, which reuse
+everything else in this file unchanged. Run bookkeeping (data loading and caches, checkpoints,
+resume, metrics, final.json, benchmarks, the command line) is the last section, "Running an
+experiment", with the helpers of `bookkeeping.py`.
 
 Everything the paper leaves open follows the official code (LAMDA-RL/GENTLE @ ba064e9,
 `rlkit/torch/algo/gentle.py`, `rlkit/torch/autoencoder.py`, `rlkit/core/rl_algorithm.py`,
 `pretrain_dynamics.py`); where paper and code disagree this file follows the paper. Every
-deliberate difference is listed in the README's "Paper <-> code" table.
+deliberate difference is listed in docs/paper_code.md.
 
 Run: `python gentle.py` (point_robot, the paper configuration), `python gentle.py --quick`
 (3k steps without relabeling, ~2 min; collects small datasets first when they are missing) or
-`python gentle.py --env cheetah_vel --ratio 1:3`.
+`python gentle.py --env cheetah_vel --ratio 1:3`; `python gentle.py --help` lists every option.
 """
 
 from __future__ import annotations
 
-import csv
-import dataclasses
 import hashlib
 import math
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Annotated
 
 import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+import tyro
 from tqdm import tqdm
 
+import bookkeeping as bk
 import collect
 import envs
-from collect import BatchedMLP, atomic_write, parse_config, save_json, set_seed, torch_save
+from collect import BatchedMLP
 
 
 # ---------------------------------------------------------------------------------------------
-# Config
+# Config: settings shared with the baselines, then GENTLE's own (flat on the command line)
 # ---------------------------------------------------------------------------------------------
+def family_default(what: str, name: str) -> tyro.conf.arg:
+    """Help text of a field whose 0 / "" means "the family's value" (envs.FamilyDefaults)."""
+    return tyro.conf.arg(help=f"{what} (0: family default, {envs.describe(name)})")
+
+
 @dataclass
-class Config:
-    # Experiment
-    env: str = "point_robot"        # task family (envs.py)
+class Run:
+    """Run: task family, seed, device and folders."""
+    env: str = "point_robot"
+    """task family: point_robot, ant_dir, cheetah_vel, cheetah_dir, hopper_params, walker_params"""
     seed: int = 0
-    device: str = "cpu"             # 'cpu' or 'cuda'
-    data_dir: str = "data"          # datasets (collect.py) and cached dynamics models
-    out_dir: str = "runs"           # outputs go to <out_dir>/<env>/<algo>/<tag>/seed<k>/
+    """seed of everything random (evaluation uses seed + 100)"""
+    device: str = "cpu"
+    """cpu or cuda"""
+    threads: int = 0
+    """torch CPU threads (0: torch's default); give each of two parallel runs 1"""
+    bf16: bool = False
+    """bfloat16 autocast in the gradient step (speed; weights and Adam stay float32)"""
+    data_dir: str = "data"
+    """datasets (collect.py) and cached models (--quick: data/quick)"""
+    out_dir: str = "runs"
+    """outputs go to <out-dir>/<env>/<algo>/<tag>/seed<k>/"""
     tag: str = "default"
-    quick: bool = False             # small budget that finishes in minutes on a CPU
-    threads: int = 0                # torch CPU threads (0: torch default)
-    bench: bool = False             # print gradient steps/s at the official sizes and exit
-    bf16: bool = False              # bfloat16 autocast in the gradient step (speed; README)
-    # Schedule (official: 500 iterations x 400 gradient steps)
+    """names the run's folder"""
+    quick: bool = False
+    """small budget that finishes in minutes on a CPU (30 x 100 steps, no relabeling)"""
+    bench: bool = False
+    """print gradient steps/s at the official sizes and exit"""
+
+
+@dataclass
+class Data:
+    """Data: which tasks and datasets the meta-policy and the encoder see."""
+    n_train_tasks: int = 0
+    """training tasks used, the first n (0: all; 4-10); test tasks unchanged"""
+    context_data: str = "expert"
+    """the encoder's data: expert, medium or mixed (Table 4); the policy's is always expert"""
+    timeout_terminal: bool = True
+    """the last transition of every episode is terminal (official loader)"""
+
+
+@dataclass
+class Schedule:
+    """Schedule and batches (official: 500 iterations x 400 gradient steps)."""
     iterations: int = 500
+    """E in Alg. 2: relabeling rounds"""
     steps_per_iter: int = 400
-    eval_every: int = 25            # iterations between evaluations (and the last one)
-    # Batches (official: meta-batch 10 tasks (cheetah_dir 4) x 256)
-    meta_batch: int = 0             # tasks per gradient step (0: family default)
-    batch: int = 256                # RL transitions per task
-    context: int = 256              # context transitions per task
-    # Networks (0: family default; official net_size 256, point_robot 64; latent 5 or 10)
-    hidden: int = 0
-    latent: int = 0
-    lr: float = 3e-4                # policy, critics and TAE (Adam)
-    # TD3+BC (Sec. 3.2; official variant)
-    discount: float = 0.0           # 0: family default (0.99; point_robot 0.9)
+    """S in Alg. 2: gradient steps per iteration"""
+    meta_batch: Annotated[int, family_default("tasks per gradient step", "meta_batch")] = 0
+    batch: int = 256
+    """RL transitions per task per step"""
+    context: int = 256
+    """context transitions per task per step"""
+
+
+@dataclass
+class Networks:
+    """Networks: sizes and learning rate of the encoder, policy and critics."""
+    hidden: Annotated[int, family_default("width of every network", "net_size")] = 0
+    latent: Annotated[int, family_default("task representation size m", "latent_dim")] = 0
+    lr: float = 3e-4
+    """Adam learning rate of the encoder, policy and critics"""
+
+
+@dataclass
+class TD3BCSettings:
+    """TD3+BC backbone (Sec. 3.2, the official variant)."""
+    discount: Annotated[float, family_default("discount", "discount")] = 0.0
     tau: float = 0.005
+    """target networks' soft-update rate"""
     reward_scale: float = 5.0
+    """the TD target uses reward_scale * r"""
     policy_noise: float = 0.2
+    """std of the target policy's smoothing noise"""
     noise_clip: float = 0.5
+    """the smoothing noise is clipped to +-noise_clip"""
     policy_freq: int = 2
-    bc_alpha: float = 2.5           # lambda = alpha / mean|Q|
-    timeout_terminal: bool = True   # official: the last transition of every episode is terminal
-    # TAE (Sec. 4.2, Eq. 4)
-    objective: str = "recon"        # 'recon' (GENTLE) or 'contrastive' (GENTLE-Contrastive)
+    """actor and target updates every policy_freq critic steps"""
+    bc_alpha: float = 2.5
+    """lambda = bc_alpha / mean|Q| weighs the Q term against behaviour cloning"""
+
+
+@dataclass
+class Evaluation:
+    """Evaluation: both protocols on train and test tasks."""
+    eval_every: int = 25
+    """iterations between evaluations (and checkpoints); the last iteration always"""
+
+
+@dataclass
+class Shared:
+    """The settings of every agent: data, schedule, networks, TD3+BC and evaluation."""
+    run: Run = field(default_factory=Run)
+    data: Data = field(default_factory=Data)
+    schedule: Schedule = field(default_factory=Schedule)
+    nets: Networks = field(default_factory=Networks)
+    td3: TD3BCSettings = field(default_factory=TD3BCSettings)
+    evaluation: Evaluation = field(default_factory=Evaluation)
+
+
+@dataclass
+class TAESettings:
+    """TAE (Sec. 4.2, Eq. 4)."""
+    objective: str = "recon"
+    """recon (GENTLE: Eq. 4) or contrastive (Table 3's GENTLE-Contrastive)"""
     recon_weight: float = 10.0
-    # Relabeling (Sec. 4.3, Algorithm 1)
-    relabel: bool = True            # --no-relabel: the context is real data only
-    policy_relabel: bool = True     # --no-policy-relabel: keep the dataset's actions
-    relabel_action: str = "sample"  # 'sample' a ~ pi(.|s, z_i) (paper), 'mean' tanh(mu(s, z_i)),
-    #                                 'official' target policy's tanh(mu(s, z_source)) (code)
-    ratio: str = ""                 # K1:K2, ego : other-task states ("": 1:3, cheetah_dir 1:1)
-    relabel_size: int = 2560        # probing pairs per task per iteration (official 10 x 256)
-    relabel_frac: float = 0.95      # share of relabeled transitions in a context batch
-    # Data
-    n_train_tasks: int = 0          # 4-10 (0: all); test tasks unchanged
-    context_data: str = "expert"    # the encoder's data: expert | medium | mixed
-    # Dynamics ensemble (official pretrain_dynamics.py)
-    ensemble: int = 7
-    dyn_lr: float = 1e-3
-    dyn_batch: int = 256
-    dyn_patience: int = 5
-    dyn_max_epochs: int = 300
-
-
-# --quick: 3k gradient steps. Relabeling is off there (Table 3's "w/o relabeling" variant):
-# it pays off only after ~20k steps (measured, README "GENTLE"): before that the TAE, trained
-# on 95 % relabeled context, gives the policy a z that real contexts at evaluation do not.
-QUICK = dict(iterations=30, steps_per_iter=100, eval_every=10, relabel=False)
-QUICK_COLLECT_STEPS = 4000  # SAC steps per task when --quick has to collect its own datasets
+    """Eq. (4)'s loss is recon_weight x mean squared error"""
 
 
 RELABEL_ACTIONS = ("sample", "mean", "official")
+
+
+@dataclass
+class Relabeling:
+    """Relabeling (Sec. 4.3, Algorithm 1)."""
+    relabel: bool = True
+    """--no-relabel: the context is real data only (Table 3's w/o Relabel)"""
+    policy_relabel: bool = True
+    """--no-policy-relabel: keep the dataset's actions (Table 3's w/o PolicyRelabel)"""
+    relabel_action: str = "sample"
+    """sample a ~ pi(.|s, z_i) (paper); mean tanh(mu(s, z_i)); official: the target policy's
+    tanh(mu(s, z_j)), z_j of the task the state comes from (official code)"""
+    ratio: str = ""
+    """K1:K2, ego : other-task probing states per target task ("": 1:3; 1:1 for cheetah_dir)"""
+    relabel_size: int = 2560
+    """K1 + K2: probing pairs per target task per iteration"""
+    relabel_frac: float = 0.95
+    """share of relabeled transitions in a context batch (official 243 of 256)"""
+
+
+@dataclass
+class DynamicsSettings:
+    """Dynamics models (Alg. 2, line 1; official pretrain_dynamics.py)."""
+    ensemble: int = 7
+    """members per training task"""
+    dyn_lr: float = 1e-3
+    """Adam learning rate"""
+    dyn_batch: int = 256
+    """batch per member"""
+    dyn_patience: int = 5
+    """stop after this many epochs without a member improving by 1 %"""
+    dyn_max_epochs: int = 300
+    """cap on epochs (official: none)"""
+
+
+@dataclass
+class Config(Shared):
+    """GENTLE: the shared settings plus the TAE, relabeling and dynamics models."""
+    tae: TAESettings = field(default_factory=TAESettings)
+    relabeling: Relabeling = field(default_factory=Relabeling)
+    dynamics: DynamicsSettings = field(default_factory=DynamicsSettings)
+
+
+def make_config(cls=None, **values) -> Config:
+    """A config from flat field values, e.g. make_config(env="ant_dir", iterations=10)."""
+    return bk.from_flat(cls or Config, **values)
+
+
+# --quick: 3k gradient steps. Relabeling is off there (Table 3's "w/o relabeling" variant):
+# it pays off only after ~20k steps (measured, docs/gentle.md): before that the TAE, trained
+# on 95 % relabeled context, gives the policy a z that real contexts at evaluation do not.
+SHARED_QUICK = dict(iterations=30, steps_per_iter=100, eval_every=10)
+QUICK = {**SHARED_QUICK, "relabel": False}
+QUICK_COLLECT_STEPS = 4000  # SAC steps per task when --quick has to collect its own datasets
 
 
 def parse_ratio(text: str) -> tuple[int, int]:
@@ -121,44 +228,74 @@ def parse_ratio(text: str) -> tuple[int, int]:
                          f"e.g. 1:3")
     k1, k2 = int(parts[0]), int(parts[1])
     if k1 + k2 == 0:
-        raise ValueError(f"--ratio {text!r}: K1 and K2 cannot both be 0")
+        raise ValueError(f"--ratio {text!r} : K1 and K2 cannot both be 0")
     return k1, k2
 
 
-def resolve(cfg: Config) -> Config:
-    """Fill family defaults (official configs/<env>.json) and the quick preset; validate."""
-    fam = envs.get_family(cfg.env)
-    hp = fam.hparams
-    c = dataclasses.replace(cfg, **(QUICK if cfg.quick else {}))
-    if c.quick and c.data_dir == "data":  # quick datasets are weaker: keep them apart
-        c.data_dir = "data/quick"
-    c.meta_batch = c.meta_batch or hp["meta_batch"]
-    c.hidden = c.hidden or hp["net_size"]
-    c.latent = c.latent or hp["latent_dim"]
-    c.discount = c.discount or hp["discount"]
-    c.ratio = c.ratio or f"1:{hp['n_aug_neg_tasks']}"
-    parse_ratio(c.ratio)
+def _check(cfg, positive=(), nonneg=(), unit=()):
+    values = bk.flat(cfg)
+    for k in positive:
+        if not values[k] > 0:
+            raise ValueError(f"--{k.replace('_', '-')} {values[k]}: must be positive")
+    for k in nonneg:
+        if not values[k] >= 0:
+            raise ValueError(f"--{k.replace('_', '-')} {values[k]}: must be >= 0")
+    for k in unit:
+        if not 0.0 <= values[k] <= 1.0:
+            raise ValueError(f"--{k.replace('_', '-')} {values[k]}: must be in [0, 1]")
+
+
+def resolve_shared(cfg: Shared, quick: dict) -> Shared:
+    """Fill the shared family defaults (envs.FamilyDefaults) and the --quick preset; check every
+    shared field. Idempotent. Raises ValueError naming the bad value and what is allowed."""
+    fam = envs.get_family(cfg.run.env)
+    if cfg.run.quick:
+        default = bk.flat(type(cfg)())
+        now = bk.flat(cfg)
+        clash = [k for k, v in quick.items() if now[k] not in (default[k], v)]
+        if clash:
+            raise ValueError(bk.preset_clash("quick", quick, clash))
+        cfg = bk.replace(cfg, **quick)
+        if cfg.run.data_dir == "data":  # quick datasets are weaker: keep them apart
+            cfg = bk.replace(cfg, data_dir="data/quick")
+    d = fam.defaults
     n_train = len(fam.train_ids)
-    c.n_train_tasks = c.n_train_tasks or n_train
-    if not (min(4, n_train) <= c.n_train_tasks <= n_train):
-        raise ValueError(f"--n-train-tasks {cfg.n_train_tasks}: {cfg.env} allows "
+    cfg = bk.replace(cfg, meta_batch=cfg.schedule.meta_batch or d.meta_batch,
+                     hidden=cfg.nets.hidden or d.net_size, latent=cfg.nets.latent or d.latent_dim,
+                     discount=cfg.td3.discount or d.discount,
+                     n_train_tasks=cfg.data.n_train_tasks or n_train)
+    _check(cfg, positive=("iterations", "steps_per_iter", "eval_every", "batch", "context",
+                          "meta_batch", "hidden", "latent", "lr", "policy_freq", "tau"),
+           nonneg=("seed", "threads", "reward_scale", "policy_noise", "noise_clip", "bc_alpha"),
+           unit=("discount", "tau"))
+    if not (min(4, n_train) <= cfg.data.n_train_tasks <= n_train):
+        raise ValueError(f"--n-train-tasks {cfg.data.n_train_tasks}: {fam.name} allows "
                          f"{min(4, n_train)}-{n_train}")
-    if c.objective not in ("recon", "contrastive"):
-        raise ValueError(f"--objective {c.objective!r}: choose 'recon' or 'contrastive'")
-    if c.relabel_action not in RELABEL_ACTIONS:
-        raise ValueError(f"--relabel-action {c.relabel_action!r}: choose one of "
-                         f"{', '.join(RELABEL_ACTIONS)}")
-    if c.context_data not in collect.DATA_KINDS:
-        raise ValueError(f"--context-data {c.context_data!r}: choose one of "
+    if cfg.data.context_data not in collect.DATA_KINDS:
+        raise ValueError(f"--context-data {cfg.data.context_data!r}: choose one of "
                          f"{', '.join(collect.DATA_KINDS)}")
-    for k in ("iterations", "steps_per_iter", "eval_every", "batch", "context", "relabel_size"):
-        if getattr(c, k) <= 0:
-            raise ValueError(f"--{k.replace('_', '-')} must be positive, got {getattr(c, k)}")
-    if not 0.0 <= c.relabel_frac <= 1.0:
-        raise ValueError(f"--relabel-frac {c.relabel_frac}: must be in [0, 1]")
-    if c.device.startswith("cuda") and not torch.cuda.is_available():
-        raise ValueError(f"--device {c.device}: CUDA is not available on this machine")
-    return c
+    dev = cfg.run.device
+    if not (dev == "cpu" or dev.startswith("cuda")):
+        raise ValueError(f"--device {dev!r}: use cpu or cuda")
+    if dev.startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError(f"--device {dev}: CUDA is not available on this machine")
+    return cfg
+
+
+def resolve(cfg: Config) -> Config:
+    """The shared checks and defaults, then GENTLE's (ratio default: 1:n_aug_neg_tasks)."""
+    cfg = resolve_shared(cfg, QUICK)
+    fam = envs.get_family(cfg.run.env)
+    cfg = bk.replace(cfg, ratio=cfg.relabeling.ratio or f"1:{fam.defaults.n_aug_neg_tasks}")
+    parse_ratio(cfg.relabeling.ratio)
+    if cfg.tae.objective not in ("recon", "contrastive"):
+        raise ValueError(f"--objective {cfg.tae.objective!r}: choose recon or contrastive")
+    if cfg.relabeling.relabel_action not in RELABEL_ACTIONS:
+        raise ValueError(f"--relabel-action {cfg.relabeling.relabel_action!r}: choose one of "
+                         f"{', '.join(RELABEL_ACTIONS)}")
+    _check(cfg, positive=("relabel_size", "ensemble", "dyn_lr", "dyn_batch", "dyn_patience",
+                          "dyn_max_epochs"), nonneg=("recon_weight",), unit=("relabel_frac",))
+    return cfg
 
 
 # ---------------------------------------------------------------------------------------------
@@ -236,50 +373,6 @@ def mlp(d_in, hidden, d_out, layers=3):
     return nn.Sequential(*mods)
 
 
-class TAE(nn.Module):
-    """Task Auto-Encoder (Sec. 4.2). Encoder: per-transition MLP -> tanh, mean-pooled over the
-    context, z in (-1, 1)^m. Decoder: [s, a, z] -> r (and s' = s + delta where dynamics vary)."""
-
-    def __init__(self, obs_dim, act_dim, latent, hidden, use_next_obs):
-        super().__init__()
-        self.use_next_obs = use_next_obs
-        ctx_dim = 2 * obs_dim + act_dim + 1 if use_next_obs else obs_dim + act_dim + 1
-        self.encoder = mlp(ctx_dim, hidden, latent)
-        self.decoder = mlp(obs_dim + act_dim + latent, hidden, 1 + (obs_dim if use_next_obs
-                                                                      else 0))
-
-    def encode(self, ctx):                                 # [..., C, ctx] -> [..., m]
-        return torch.tanh(self.encoder(ctx)).mean(dim=-2)
-
-    def decode(self, obs, act, z):                         # [T, B, .], z [T, m] -> [T, B, out]
-        z = z[:, None, :].expand(-1, obs.shape[1], -1)
-        out = self.decoder(torch.cat([obs, act, z], dim=-1))
-        if self.use_next_obs:
-            return torch.cat([out[..., :1], obs + out[..., 1:]], dim=-1)  # residual s'
-        return out
-
-
-def tae_loss(tae: TAE, ctx_batch: dict, z, weight: float):
-    """Eq. (4): reconstruct (r, s') of the context transitions from (s, a, z), where z is the
-    pooled encoding of the same context. Mean squared error over all elements, x weight."""
-    pred = tae.decode(ctx_batch["obs"], ctx_batch["act"], z)
-    target = ctx_batch["rew"][..., None]
-    if tae.use_next_obs:
-        target = torch.cat([target, ctx_batch["next_obs"]], dim=-1)
-    return weight * F.mse_loss(pred, target)
-
-
-def contrastive_loss(z, task_rows, eps=0.1):
-    """GENTLE-Contrastive / FOCAL's distance-metric loss on task embeddings z [K, m] with task
-    labels [K]: same task -> squared distance, different tasks -> 1 / (d^2 + eps)."""
-    d2 = ((z[:, None] - z[None]) ** 2).sum(-1)
-    same = (task_rows[:, None] == task_rows[None]).float()
-    off = 1 - torch.eye(len(z), device=z.device)
-    pos = (same * off * d2).sum() / (same * off).sum().clamp(min=1)
-    neg = ((1 - same) / (d2 + eps)).sum() / (1 - same).sum().clamp(min=1)
-    return pos + neg
-
-
 class Policy(nn.Module):
     """Tanh-Gaussian policy pi(a | s, z) (official TanhGaussianPolicy, log_std in [-20, 0])."""
 
@@ -308,6 +401,229 @@ class Critics(nn.Module):
     def forward(self, obs, act, z):
         x = torch.cat([obs, act, z], -1)
         return torch.stack([self.q1(x), self.q2(x)]).squeeze(-1)
+
+
+# ---------------------------------------------------------------------------------------------
+# The encoder interface (implemented by GENTLE's TAE below and by baselines.py's encoders)
+# ---------------------------------------------------------------------------------------------
+class Encoder(nn.Module):
+    """A task-representation learner. The training loop, the backbone and the evaluation
+    protocols use only this:
+      infer(ctx [T, C, ctx_dim]) -> z [T, m]      the task representation of a context
+      loss(ctx_batch, rows) -> (loss, z, logs)     the representation objective on one context
+                                                   batch (dict of [T, C, .], tasks `rows`) and
+                                                   the z [T, m] the RL step uses (detached there)
+      relabels                                     trains on Algorithm 1's probing data
+      prepare(data, opt)                           optional step before Algorithm 2 (e.g. a
+                                                   pretraining phase), given the encoder's Adam
+      state_key                                    the encoder's name in ckpt.pt
+    """
+    relabels = False
+    state_key = "encoder"
+
+    def infer(self, ctx):
+        raise NotImplementedError
+
+    def loss(self, ctx_batch: dict, rows: torch.Tensor):
+        raise NotImplementedError
+
+    def prepare(self, data: dict, opt):
+        pass
+
+
+# ---------------------------------------------------------------------------------------------
+# TAE (Sec. 4.2) and its objective, Eq. (4)
+# ---------------------------------------------------------------------------------------------
+class TAE(Encoder):
+    """Task Auto-Encoder. Encoder q_theta: per-transition MLP -> tanh, mean-pooled over the
+    context, z in (-1, 1)^m. Decoder q_psi: [s, a, z] -> r (and s' = s + delta where dynamics
+    vary). Trained by Eq. (4), or by the contrastive loss for GENTLE-Contrastive."""
+    relabels = True
+    state_key = "tae"
+
+    def __init__(self, obs_dim, act_dim, latent, hidden, use_next_obs,
+                 settings: TAESettings | None = None):
+        super().__init__()
+        self.use_next_obs, self.settings = use_next_obs, settings or TAESettings()
+        ctx_dim = 2 * obs_dim + act_dim + 1 if use_next_obs else obs_dim + act_dim + 1
+        self.encoder = mlp(ctx_dim, hidden, latent)
+        self.decoder = mlp(obs_dim + act_dim + latent, hidden, 1 + (obs_dim if use_next_obs
+                                                                      else 0))
+
+    def encode(self, ctx):                                 # [..., C, ctx] -> [..., m]
+        return torch.tanh(self.encoder(ctx)).mean(dim=-2)
+
+    def decode(self, obs, act, z):                         # [T, B, .], z [T, m] -> [T, B, out]
+        z = z[:, None, :].expand(-1, obs.shape[1], -1)
+        out = self.decoder(torch.cat([obs, act, z], dim=-1))
+        if self.use_next_obs:
+            return torch.cat([out[..., :1], obs + out[..., 1:]], dim=-1)  # residual s'
+        return out
+
+    @torch.no_grad()
+    def infer(self, ctx):
+        return self.encode(ctx)
+
+    def loss(self, ctx_batch, rows):
+        ctx = context_of(ctx_batch, self.use_next_obs)                     # [T, C, ctx]
+        if self.settings.objective == "recon":
+            z = self.encode(ctx)                                           # [T, m]
+            return tae_loss(self, ctx_batch, z, self.settings.recon_weight), z, {}
+        # GENTLE-Contrastive: two disjoint halves of each context give two embeddings per task
+        h = ctx.shape[1] // 2
+        z2 = self.encode(torch.stack([ctx[:, :h], ctx[:, h:2 * h]], 0))    # [2, T, m]
+        labels = torch.cat([rows, rows])
+        return contrastive_loss(z2.reshape(-1, z2.shape[-1]), labels), z2.mean(0), {}
+
+
+def tae_loss(tae: TAE, ctx_batch: dict, z, weight: float):
+    """Eq. (4): reconstruct (r, s') of the context transitions from (s, a, z), where z is the
+    pooled encoding of the same context. Mean squared error over all elements, x weight."""
+    pred = tae.decode(ctx_batch["obs"], ctx_batch["act"], z)
+    target = ctx_batch["rew"][..., None]
+    if tae.use_next_obs:
+        target = torch.cat([target, ctx_batch["next_obs"]], dim=-1)
+    return weight * F.mse_loss(pred, target)                                # Eq. (4)
+
+
+def contrastive_loss(z, task_rows, eps=0.1):
+    """GENTLE-Contrastive / FOCAL's distance-metric loss on task embeddings z [K, m] with task
+    labels [K]: same task -> squared distance, different tasks -> 1 / (d^2 + eps)."""
+    d2 = ((z[:, None] - z[None]) ** 2).sum(-1)
+    same = (task_rows[:, None] == task_rows[None]).float()
+    off = 1 - torch.eye(len(z), device=z.device)
+    pos = (same * off * d2).sum() / (same * off).sum().clamp(min=1)
+    neg = ((1 - same) / (d2 + eps)).sum() / (1 - same).sum().clamp(min=1)
+    return pos + neg
+
+
+# ---------------------------------------------------------------------------------------------
+# TD3+BC backbone (Sec. 3.2; the official variant: min(Q1, Q2) and a stochastic actor sample)
+# ---------------------------------------------------------------------------------------------
+def td3bc_critic_loss(b, z, policy_t, critics, critics_t, s: TD3BCSettings):
+    with torch.no_grad():
+        a2 = policy_t(b["next_obs"], z, deterministic=True)
+        noise = (torch.randn_like(a2) * s.policy_noise).clamp(-s.noise_clip, s.noise_clip)
+        a2 = (a2 + noise).clamp(-1.0, 1.0)
+        q_t = critics_t(b["next_obs"], a2, z).min(0).values
+        y = s.reward_scale * b["rew"] + (1 - b["done"]) * s.discount * q_t
+    q = critics(b["obs"], b["act"], z)                                   # [2, T, B]
+    return ((q - y) ** 2).mean(dim=(1, 2)).sum(), q.detach()
+
+
+def td3bc_actor_loss(b, z, policy, critics, s: TD3BCSettings):
+    a = policy(b["obs"], z)                                 # reparameterised stochastic sample
+    q = critics(b["obs"], a, z).min(0).values
+    lam = s.bc_alpha / q.abs().mean().detach()
+    return -lam * q.mean() + F.mse_loss(a, b["act"])
+
+
+class TD3BC:
+    """The meta-policy pi(a | s, z), its twin critics Q(s, a, z) and their targets."""
+
+    def __init__(self, obs_dim, act_dim, nets: Networks, settings: TD3BCSettings, device):
+        o, a, m, h = obs_dim, act_dim, nets.latent, nets.hidden
+        self.settings, self.latent = settings, m
+        self.policy = Policy(o, a, m, h).to(device)
+        self.policy_t = Policy(o, a, m, h).to(device).requires_grad_(False)
+        self.policy_t.load_state_dict(self.policy.state_dict())
+        self.critics = Critics(o, a, m, h).to(device)
+        self.critics_t = Critics(o, a, m, h).to(device).requires_grad_(False)
+        self.critics_t.load_state_dict(self.critics.state_dict())
+        self.policy_opt = adam(self.policy.parameters(), nets.lr)
+        self.critic_opt = adam(self.critics.parameters(), nets.lr)
+
+    def critic_loss(self, b, z):
+        return td3bc_critic_loss(b, z, self.policy_t, self.critics, self.critics_t, self.settings)
+
+    def actor_update(self, b, z, autocast) -> float:
+        """Actor step, then the targets' soft updates (official: only on actor steps)."""
+        with autocast():
+            loss = td3bc_actor_loss(b, z, self.policy, self.critics, self.settings)
+        self.policy_opt.zero_grad(set_to_none=True)
+        loss.backward(inputs=list(self.policy.parameters()))
+        self.policy_opt.step()
+        collect.soft_update(self.critics_t, self.critics, self.settings.tau)
+        collect.soft_update(self.policy_t, self.policy, self.settings.tau)
+        return loss.item()
+
+    def modules(self):
+        return {"policy": self.policy, "policy_t": self.policy_t, "critics": self.critics,
+                "critics_t": self.critics_t, "policy_opt": self.policy_opt,
+                "critic_opt": self.critic_opt}
+
+
+# ---------------------------------------------------------------------------------------------
+# Agent = TD3+BC backbone + encoder; one gradient step of Algorithm 2
+# ---------------------------------------------------------------------------------------------
+class Agent:
+    """What training, evaluation and checkpoints see of any method: `update`, `infer_z`,
+    `act`, `state_dict`. The encoder is built before the backbone (the order fixes the
+    initial weights for a seed)."""
+
+    def __init__(self, algo: str, encoder: Encoder, cfg: Shared, fam: envs.Family, device):
+        self.algo, self.cfg, self.fam, self.device = algo, cfg, fam, device
+        self.latent = cfg.nets.latent
+        self.encoder = encoder.to(device)
+        self.backbone = TD3BC(fam.obs_dim, fam.act_dim, cfg.nets, cfg.td3, device)
+        self.encoder_opt = adam([p for p in encoder.parameters() if p.requires_grad],
+                                cfg.nets.lr)
+        self.steps = 0
+        # --bf16: the gradient step's forward passes in bfloat16 (weights, optimisers, backward
+        # accumulation, relabeling and evaluation stay float32)
+        self.autocast = lambda: torch.autocast(torch.device(device).type, torch.bfloat16,
+                                               enabled=cfg.run.bf16)
+
+    def update(self, rl: dict, ctx_batch: dict, rows) -> dict:
+        """Alg. 2, lines 7 and 9-11 on one meta-batch: rl and ctx_batch are dicts of [T, B, .]
+        and [T, C, .] for the tasks `rows` [T]."""
+        bb = self.backbone
+        with self.autocast():
+            # Alg. 2, lines 7 and 9: the encoder's loss, and z_i = q_theta(B_i^c) from the
+            # same forward pass (the pre-update encoder, as in the official code)
+            loss_c, z, logs = self.encoder.loss(ctx_batch, rows)
+            # line 10: states concatenated with z, detached: no RL gradient into the encoder
+            z_b = z.detach()[:, None].expand(-1, rl["obs"].shape[1], -1)   # [T, B, m]
+            q_loss, q = bb.critic_loss(rl, z_b)                            # line 11: critics
+        # the two losses share no parameters (z is detached): one backward pass for both
+        self.encoder_opt.zero_grad(set_to_none=True)
+        bb.critic_opt.zero_grad(set_to_none=True)
+        (loss_c + q_loss).backward()
+        self.encoder_opt.step()                                            # line 7
+        bb.critic_opt.step()
+        info = {"context_loss": loss_c.item(), "critic_loss": q_loss.item(),
+                "q": q.mean().item(), **logs}
+        if self.steps % bb.settings.policy_freq == 0:                      # line 11: actor
+            info["actor_loss"] = bb.actor_update(rl, z_b, self.autocast)
+        self.steps += 1
+        return info
+
+    @torch.no_grad()
+    def infer_z(self, ctx):  # [T, C, ctx_dim] -> [T, m]
+        return self.encoder.infer(ctx)
+
+    @torch.no_grad()
+    def act(self, obs, z, deterministic=True):  # [T, o], [T, m] -> [T, a]
+        return self.backbone.policy(obs, z, deterministic)
+
+    def modules(self):
+        key = self.encoder.state_key
+        return {key: self.encoder, f"{key}_opt": self.encoder_opt, **self.backbone.modules()}
+
+    def state_dict(self):
+        return {**{k: m.state_dict() for k, m in self.modules().items()}, "steps": self.steps}
+
+    def load_state_dict(self, sd):
+        for k, m in self.modules().items():
+            m.load_state_dict(sd[k])
+        self.steps = sd["steps"]
+
+
+def make_agent(cfg: Config, fam: envs.Family, device) -> Agent:
+    """GENTLE: the TAE under the TD3+BC backbone."""
+    tae = TAE(fam.obs_dim, fam.act_dim, cfg.nets.latent, cfg.nets.hidden,
+              fam.defaults.use_next_obs, cfg.tae)
+    return Agent("gentle", tae, cfg, fam, device)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -349,14 +665,15 @@ class Dynamics(nn.Module):
         return out[..., 0], nxt
 
 
-def train_dynamics(data: TaskData, cfg: Config, fam, gen: torch.Generator) -> Dynamics:
+def train_dynamics(data: TaskData, s: DynamicsSettings, hidden: int, fam,
+                   gen: torch.Generator) -> Dynamics:
     """Holdout min(20 %, 1000) per task; each member trains on its own bootstrap of the rest;
     a member's weights are kept when its holdout MSE improves by > 1 %; stop after `patience`
     epochs without any member improving (official MultiTaskDynamics.train)."""
-    T, E, dev = len(data.task_ids), cfg.ensemble, data.obs.device
-    use_next = fam.hparams["use_next_obs"]
-    model = Dynamics(T, E, fam.obs_dim, fam.act_dim, cfg.hidden, use_next).to(dev)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.dyn_lr)
+    T, E, dev = len(data.task_ids), s.ensemble, data.obs.device
+    use_next = fam.defaults.use_next_obs
+    model = Dynamics(T, E, fam.obs_dim, fam.act_dim, hidden, use_next).to(dev)
+    opt = torch.optim.Adam(model.parameters(), lr=s.dyn_lr)
     n = data.n.cpu()
     perm = [torch.randperm(int(k), generator=gen) for k in n]
     n_hold = torch.clamp((0.2 * n).long(), max=1000)
@@ -387,11 +704,11 @@ def train_dynamics(data: TaskData, cfg: Config, fam, gen: torch.Generator) -> Dy
     # (its snapshots freeze) after `patience` epochs in which none of its members improved
     stale = torch.zeros(T, dtype=torch.long, device=dev)
     active = torch.ones(T, dtype=torch.bool, device=dev)
-    for epoch in range(cfg.dyn_max_epochs):
+    for epoch in range(s.dyn_max_epochs):
         order = torch.argsort(torch.rand(T * E, n_tr, generator=gen), dim=1).to(dev)
         shuffled = torch.gather(boot, 1, order)
-        for i in range(0, n_tr, cfg.dyn_batch):
-            x, y = xy(task_of, shuffled[:, i:i + cfg.dyn_batch])
+        for i in range(0, n_tr, s.dyn_batch):
+            x, y = xy(task_of, shuffled[:, i:i + s.dyn_batch])
             loss = ((model.members(x) - y) ** 2).mean((1, 2)).sum() + model.decay_loss()
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -404,34 +721,13 @@ def train_dynamics(data: TaskData, cfg: Config, fam, gen: torch.Generator) -> Dy
             best_state[k][improved] = v[improved]
         best = torch.where(improved, mse, best)
         stale = torch.where(improved.view(T, E).any(1), 0, stale + 1)
-        active &= stale < cfg.dyn_patience
+        active &= stale < s.dyn_patience
         if not active.any():
             break
     model.load_state_dict(best_state)
     model.holdout_mse = best.view(T, E).mean(1).tolist()
     model.epochs = epoch + 1
     return model.requires_grad_(False).eval()
-
-
-# ---------------------------------------------------------------------------------------------
-# TD3+BC losses (Sec. 3.2; the official variant: min(Q1, Q2) and a stochastic actor sample)
-# ---------------------------------------------------------------------------------------------
-def td3bc_critic_loss(b, z, policy_t, critics, critics_t, cfg: Config):
-    with torch.no_grad():
-        a2 = policy_t(b["next_obs"], z, deterministic=True)
-        noise = (torch.randn_like(a2) * cfg.policy_noise).clamp(-cfg.noise_clip, cfg.noise_clip)
-        a2 = (a2 + noise).clamp(-1.0, 1.0)
-        q_t = critics_t(b["next_obs"], a2, z).min(0).values
-        y = cfg.reward_scale * b["rew"] + (1 - b["done"]) * cfg.discount * q_t
-    q = critics(b["obs"], b["act"], z)                                   # [2, T, B]
-    return ((q - y) ** 2).mean(dim=(1, 2)).sum(), q.detach()
-
-
-def td3bc_actor_loss(b, z, policy, critics, cfg: Config):
-    a = policy(b["obs"], z)                                 # reparameterised stochastic sample
-    q = critics(b["obs"], a, z).min(0).values
-    lam = cfg.bc_alpha / q.abs().mean().detach()
-    return -lam * q.mean() + F.mse_loss(a, b["act"])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -445,126 +741,79 @@ def ratio_counts(ratio: str, total: int) -> tuple[int, int]:
 
 
 @torch.no_grad()
-def relabel(data: TaskData, dyn: Dynamics, tae: TAE, policy: Policy, cfg: Config,
-            policy_t: Policy | None = None) -> dict:
-    """For every training task i: K1 states from D_i and K2 from the other training tasks'
-    datasets (uniform over the other tasks), actions a ~ pi(. | s, z_i) from the up-to-date
-    meta-policy, labels (r, s') from task i's model M_i. z_i is the task representation of a
-    real context of task i. Returns a context buffer {obs, act, rew, next_obs} [T, K1+K2, .]."""
+def relabel(data: TaskData, dyn: Dynamics, encoder: Encoder, backbone: TD3BC,
+            s: Relabeling) -> dict:
+    """Algorithm 1 for all training tasks at once: for every target task i, K1 states from D_i
+    and K2 from the other training tasks' datasets, actions from the up-to-date meta-policy,
+    labels (r, s') from task i's model M_i. z_i is the representation of a real context of
+    task i. Returns D_aug, a context buffer {obs, act, rew, next_obs} [T, K1+K2, .]."""
     T, dev = len(data.task_ids), data.obs.device
-    n1, n2 = ratio_counts(cfg.ratio, cfg.relabel_size)
-    rows = torch.arange(T, device=dev)
-    src = rows[:, None].expand(T, n1)                                    # ego states
-    if n2:
-        other = (rows[:, None] + torch.randint(1, T, (T, n2), device=dev)) % T  # j != i
+    n1, n2 = ratio_counts(s.ratio, s.relabel_size)
+    rows = torch.arange(T, device=dev)                                   # Alg. 1, line 2: i
+    src = rows[:, None].expand(T, n1)                                    # lines 3-4: s ~ D_i
+    if n2:                                                    # lines 8-9: s ~ D_j, j != i
+        other = (rows[:, None] + torch.randint(1, T, (T, n2), device=dev)) % T
         src = torch.cat([src, other], 1)                                 # [T, K1+K2]
     idx = (torch.rand(src.shape, device=dev) * data.n[src]).long()
     probe = data.gather(src, idx)
     obs, act = probe["obs"], probe["act"]
-    if cfg.policy_relabel:
-        real = data.sample(rows, cfg.relabel_size)
-        z = tae.encode(context_of(real, tae.use_next_obs))               # [T, m]
-        if cfg.relabel_action == "official":  # target policy's mean, z of the states' own task
-            act = policy_t(obs, z[src], deterministic=True)
+    if s.policy_relabel:                                      # lines 5, 10: a ~ pi(.|s, z_i)
+        real = data.sample(rows, s.relabel_size)
+        z = encoder.infer(context_of(real, encoder.use_next_obs))        # [T, m]
+        if s.relabel_action == "official":  # target policy's mean, z of the states' own task
+            act = backbone.policy_t(obs, z[src], deterministic=True)
         else:
-            act = policy(obs, z[:, None].expand(-1, obs.shape[1], -1),
-                         deterministic=cfg.relabel_action == "mean")
-    rew, nxt = dyn.predict(obs, act)
+            act = backbone.policy(obs, z[:, None].expand(-1, obs.shape[1], -1),
+                                  deterministic=s.relabel_action == "mean")
+    rew, nxt = dyn.predict(obs, act)                          # lines 5, 10: (s', r) = M_i(s, a)
     return {"obs": obs, "act": act, "rew": rew, "next_obs": nxt if nxt is not None
             else probe["next_obs"], "src": src, "n_ego": n1, "n_other": n2}
 
 
 # ---------------------------------------------------------------------------------------------
-# GENTLE: one gradient step (Algorithm 2, lines 5-11)
+# Meta-training (Algorithm 2)
 # ---------------------------------------------------------------------------------------------
-class GENTLE:
-    algo = "gentle"
+def meta_batch_rows(meta_batch: int, T: int, device) -> torch.Tensor:
+    """The training tasks of one meta-batch: `meta_batch` of the T tasks, without replacement,
+    or with replacement when meta_batch > T (official: cheetah_dir draws 4 of its 2 tasks, and
+    so would 4-8 training tasks at the default 10; `--meta-batch T` draws each task once)."""
+    if meta_batch > T:
+        return torch.randint(T, (meta_batch,), device=device)
+    return torch.randperm(T, device=device)[:meta_batch]
 
-    def __init__(self, cfg: Config, fam: envs.Family, device):
-        o, a, m, h = fam.obs_dim, fam.act_dim, cfg.latent, cfg.hidden
-        self.cfg, self.fam, self.device = cfg, fam, device
-        self.use_next_obs = fam.hparams["use_next_obs"]
-        self.tae = TAE(o, a, m, h, self.use_next_obs).to(device)
-        self.policy = Policy(o, a, m, h).to(device)
-        self.policy_t = Policy(o, a, m, h).to(device).requires_grad_(False)
-        self.policy_t.load_state_dict(self.policy.state_dict())
-        self.critics = Critics(o, a, m, h).to(device)
-        self.critics_t = Critics(o, a, m, h).to(device).requires_grad_(False)
-        self.critics_t.load_state_dict(self.critics.state_dict())
-        self.tae_opt = adam(self.tae.parameters(), cfg.lr)
-        self.policy_opt = adam(self.policy.parameters(), cfg.lr)
-        self.critic_opt = adam(self.critics.parameters(), cfg.lr)
-        self.steps = 0
-        # --bf16: the gradient step's forward passes in bfloat16 (weights, optimisers, backward
-        # accumulation, relabeling and evaluation stay float32)
-        self.autocast = lambda: torch.autocast(torch.device(device).type, torch.bfloat16,
-                                               enabled=cfg.bf16)
 
-    # -- encoder interface used by `evaluate` (baselines implement the same two methods) --
-    @torch.no_grad()
-    def infer_z(self, ctx):  # [T, C, ctx_dim] -> [T, m]
-        return self.tae.encode(ctx)
+def sample_context(data: TaskData, relabeled: dict | None, rows, size: int,
+                   frac: float) -> dict:
+    """Alg. 2, line 6: a context batch B_i^c per task of `rows` from D_aug_i and D_i, a share
+    `frac` of its `size` transitions relabeled (official: 243 of 256), the rest real."""
+    n_rel = int(size * frac) if relabeled is not None else 0
+    real = data.sample(rows, size - n_rel)
+    if not n_rel:
+        return real
+    idx = torch.randint(relabeled["obs"].shape[1], (len(rows), n_rel), device=rows.device)
+    r = rows[:, None]
+    rel = {k: relabeled[k][r, idx] for k in ("obs", "act", "rew", "next_obs")}
+    return {k: torch.cat([real[k], rel[k]], 1) for k in rel}
 
-    @torch.no_grad()
-    def act(self, obs, z, deterministic=True):  # [T, o], [T, m] -> [T, a]
-        return self.policy(obs, z, deterministic)
 
-    def context_loss(self, ctx_batch, rows):
-        """The representation objective on one context batch; returns (loss, z)."""
-        ctx = context_of(ctx_batch, self.use_next_obs)                     # [T, C, ctx]
-        if self.cfg.objective == "recon":
-            z = self.tae.encode(ctx)                                       # [T, m]
-            return tae_loss(self.tae, ctx_batch, z, self.cfg.recon_weight), z
-        # GENTLE-Contrastive: two disjoint halves of each context give two embeddings per task
-        h = ctx.shape[1] // 2
-        z2 = self.tae.encode(torch.stack([ctx[:, :h], ctx[:, h:2 * h]], 0))  # [2, T, m]
-        labels = torch.cat([rows, rows])
-        return contrastive_loss(z2.reshape(-1, z2.shape[-1]), labels), z2.mean(0)
-
-    def update(self, rl: dict, ctx_batch: dict, rows) -> dict:
-        cfg = self.cfg
-        with self.autocast():
-            loss_c, z = self.context_loss(ctx_batch, rows)
-            # task representation detached into actor and critics: no RL gradient into the encoder
-            z_b = z.detach()[:, None].expand(-1, rl["obs"].shape[1], -1)   # [T, B, m]
-            q_loss, q = td3bc_critic_loss(rl, z_b, self.policy_t, self.critics, self.critics_t,
-                                          cfg)
-        # the two losses share no parameters (z is detached): one backward pass for both
-        self.tae_opt.zero_grad(set_to_none=True)
-        self.critic_opt.zero_grad(set_to_none=True)
-        (loss_c + q_loss).backward()
-        self.tae_opt.step()
-        self.critic_opt.step()
-        info = {"context_loss": loss_c.item(), "critic_loss": q_loss.item(),
-                "q": q.mean().item()}
-        if self.steps % cfg.policy_freq == 0:
-            with self.autocast():
-                pi_loss = td3bc_actor_loss(rl, z_b, self.policy, self.critics, cfg)
-            self.policy_opt.zero_grad(set_to_none=True)
-            pi_loss.backward(inputs=list(self.policy.parameters()))
-            self.policy_opt.step()
-            collect.soft_update(self.critics_t, self.critics, cfg.tau)
-            collect.soft_update(self.policy_t, self.policy, cfg.tau)
-            info["actor_loss"] = pi_loss.item()
-        self.steps += 1
-        return info
-
-    def rl_modules(self):
-        """The TD3+BC meta-policy's state (shared with the baselines)."""
-        return {"policy": self.policy, "policy_t": self.policy_t, "critics": self.critics,
-                "critics_t": self.critics_t, "policy_opt": self.policy_opt,
-                "critic_opt": self.critic_opt}
-
-    def modules(self):
-        return {"tae": self.tae, "tae_opt": self.tae_opt, **self.rl_modules()}
-
-    def state_dict(self):
-        return {**{k: m.state_dict() for k, m in self.modules().items()}, "steps": self.steps}
-
-    def load_state_dict(self, sd):
-        for k, m in self.modules().items():
-            m.load_state_dict(sd[k])
-        self.steps = sd["steps"]
+def meta_train(agent: Agent, data: dict, dyn: Dynamics | None, cfg: Shared, start: int = 0,
+               after_iteration=lambda it, info: None):
+    """Algorithm 2 from iteration `start` on. `dyn`: the models of line 1 (None: no
+    relabeling, the context is real data). `after_iteration(it, info)`: the run's bookkeeping
+    (evaluation, metrics, checkpoint), not part of the algorithm."""
+    sch, T = cfg.schedule, len(data["train_ids"])
+    frac = cfg.relabeling.relabel_frac if dyn is not None else 0.0
+    device = data["train"].n.device
+    for it in range(start, sch.iterations):                              # Alg. 2, line 2
+        # line 3: D_aug of every training task by Algorithm 1, rebuilt every iteration
+        relabeled = relabel(data["ctx"], dyn, agent.encoder, agent.backbone, cfg.relabeling) \
+            if dyn is not None else None
+        for _ in range(sch.steps_per_iter):                              # line 4
+            rows = meta_batch_rows(sch.meta_batch, T, device)            # the meta-batch's tasks
+            rl = data["train"].sample(rows, sch.batch)                   # line 10: RL batches
+            ctx = sample_context(data["ctx"], relabeled, rows, sch.context, frac)  # line 6
+            info = agent.update(rl, ctx, rows)                           # lines 7, 9-11
+        after_iteration(it + 1, info)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -583,17 +832,18 @@ def evaluate(agent, family: str, task_ids, protocol: str, norm, offline: TaskDat
       one-shot:      the meta-policy first collects online_context transitions per task with
                      z = 0 (the prior) and stochastic actions; each episode then appends as many
                      transitions resampled with replacement from those.
-    `agent` provides infer_z(ctx [T, C, d]) and act(obs [T, o], z [T, m], deterministic)."""
+    `agent` provides infer_z(ctx [T, C, d]), act(obs [T, o], z [T, m], deterministic) and
+    `latent` (m)."""
     fam = envs.get_family(family)
     T, L = len(task_ids), fam.max_steps
     episodes = episodes or max(1, 600 // L)
     nz = normalizer(norm, device)
-    use_next = fam.hparams["use_next_obs"]
+    use_next = fam.defaults.use_next_obs
     rows = torch.arange(T, device=device)
     venv = envs.TaskVecEnv(family, task_ids, seed=seed)
     g = torch.Generator(device=device).manual_seed(seed)
     if protocol == "one_shot":
-        pool = collect_online_context(agent, venv, fam.hparams["online_context"], nz, device)
+        pool = collect_online_context(agent, venv, fam.defaults.online_context, nz, device)
     elif protocol == "given_context":
         if offline is None or offline.task_ids != list(task_ids):
             raise ValueError("given-context evaluation needs the tasks' offline data")
@@ -636,7 +886,7 @@ def collect_online_context(agent, venv, n: int, nz, device) -> torch.Tensor:
     restarting episodes on done. -> [T, n, ctx_dim] (s, s' normalised; r raw)."""
     fam = venv.fam
     T = venv.num_envs
-    z0 = torch.zeros(T, agent.cfg.latent, device=device)
+    z0 = torch.zeros(T, agent.latent, device=device)
     obs, _ = venv.reset()
     out = []
     for _ in range(n):
@@ -644,87 +894,16 @@ def collect_online_context(agent, venv, n: int, nz, device) -> torch.Tensor:
         a = agent.act(o, z0, deterministic=False)
         obs, r, term, trunc, info = venv.step(a.cpu().numpy())
         parts = [o, a, torch.as_tensor(r, dtype=torch.float32, device=device)[:, None]]
-        if fam.hparams["use_next_obs"]:
+        if fam.defaults.use_next_obs:
             parts.append(nz(info["final_obs"]))
         out.append(torch.cat(parts, -1))
     return torch.stack(out, 1)
 
 
-# ---------------------------------------------------------------------------------------------
-# Training loop (Algorithm 2) with outputs, checkpoints and resume
-# ---------------------------------------------------------------------------------------------
-def run_dir(cfg: Config, algo: str) -> Path:
-    return Path(cfg.out_dir) / cfg.env / algo / cfg.tag / f"seed{cfg.seed}"
+HEADLINE = ("given_context_train", "given_context_test", "one_shot_train", "one_shot_test")
 
 
-def load_data(cfg: Config, fam, device):
-    """Expert data for the policy (and given-context evaluation), `context_data` for the
-    encoder. Collects the datasets first when they are missing."""
-    try:
-        expert = collect.load_dataset(cfg.env, "expert", cfg.data_dir)
-        ctx_ds = expert if cfg.context_data == "expert" else \
-            collect.load_dataset(cfg.env, cfg.context_data, cfg.data_dir)
-    except collect.DatasetError as e:
-        if not str(e).startswith("no dataset file"):
-            raise
-        print(f"[gentle] {e.args[0].split(';')[0]}: collecting the {cfg.env} datasets first "
-              f"(python collect.py --env {cfg.env} --data-dir {cfg.data_dir})")
-        c = collect.CollectConfig(env=cfg.env, data_dir=cfg.data_dir, seed=0, device=cfg.device,
-                                  steps=QUICK_COLLECT_STEPS if cfg.quick else 0)
-        collect.make_datasets(c, collect.train_experts(c))
-        return load_data(cfg, fam, device)
-    train_ids = fam.train_ids[:cfg.n_train_tasks]
-    obs = np.concatenate([expert.task(t)["obs"] for t in train_ids])
-    mean, std = obs.mean(0), np.sqrt(obs.var(0) + 1e-8)
-    mk = lambda ds, ids: TaskData(ds, ids, mean, std, device, cfg.timeout_terminal)  # noqa
-    return {"train": mk(expert, train_ids), "ctx": mk(ctx_ds, train_ids),
-            "eval_train": mk(expert, fam.train_ids), "eval_test": mk(expert, fam.test_ids),
-            "norm": (mean.astype(np.float32), std.astype(np.float32)), "train_ids": train_ids}
-
-
-def fingerprint(data: TaskData) -> str:
-    """Short hash of a TaskData's contents (normalised transitions of its tasks): cache files
-    derived from a dataset carry it in their name, so new datasets never meet stale models."""
-    return hashlib.sha1(data.packed.cpu().numpy().tobytes()).hexdigest()[:10]
-
-
-def get_dynamics(cfg: Config, fam, data: TaskData) -> Dynamics:
-    """Dynamics ensembles cached per (family, dataset contents, seed, train tasks, dynamics
-    settings) and reused."""
-    settings = (cfg.hidden, cfg.ensemble, cfg.dyn_lr, cfg.dyn_batch, cfg.dyn_patience,
-                cfg.dyn_max_epochs)
-    key = hashlib.sha1(repr(settings).encode()).hexdigest()[:6]
-    path = Path(cfg.data_dir) / cfg.env / (f"dynamics_{cfg.context_data}_{fingerprint(data)}_"
-                                           f"seed{cfg.seed}_tasks{len(data.task_ids)}_"
-                                           f"h{cfg.hidden}_e{cfg.ensemble}_{key}.pt")
-    T = len(data.task_ids)
-    model = Dynamics(T, cfg.ensemble, fam.obs_dim, fam.act_dim, cfg.hidden,
-                     fam.hparams["use_next_obs"]).to(data.obs.device)
-    if path.exists():
-        model.load_state_dict(torch.load(path, map_location=data.obs.device))
-        return model.requires_grad_(False).eval()
-    t0 = time.time()
-    gen = torch.Generator().manual_seed(cfg.seed)
-    model = train_dynamics(data, cfg, fam, gen)
-    torch_save(path, model.state_dict())
-    print(f"[gentle] dynamics: {T} tasks x {cfg.ensemble} members, {model.epochs} epochs, "
-          f"{time.time() - t0:.0f} s, holdout MSE {np.mean(model.holdout_mse):.4g} -> {path}")
-    return model
-
-
-def sample_context(data: TaskData, relabeled: dict | None, rows, cfg: Config) -> dict:
-    """Context batch per task: relabel_frac of it from the relabeled buffer, the rest real."""
-    n_rel = int(cfg.context * cfg.relabel_frac) if relabeled is not None else 0
-    real = data.sample(rows, cfg.context - n_rel)
-    if not n_rel:
-        return real
-    idx = torch.randint(relabeled["obs"].shape[1], (len(rows), n_rel), device=rows.device)
-    r = rows[:, None]
-    rel = {k: relabeled[k][r, idx] for k in ("obs", "act", "rew", "next_obs")}
-    return {k: torch.cat([real[k], rel[k]], 1) for k in rel}
-
-
-def evaluate_all(agent, cfg, data, seed) -> dict:
+def evaluate_all(agent, cfg: Shared, data, seed) -> dict:
     """Both protocols on train and test tasks. Runs on its own RNG stream (seeded), so it
     neither depends on nor disturbs the training stream."""
     out = {}
@@ -733,149 +912,171 @@ def evaluate_all(agent, cfg, data, seed) -> dict:
         for split, key in (("train", "eval_train"), ("test", "eval_test")):
             d = data[key]
             for protocol in ("given_context", "one_shot"):
-                r = evaluate(agent, cfg.env, d.task_ids, protocol, data["norm"], d, seed,
+                r = evaluate(agent, cfg.run.env, d.task_ids, protocol, data["norm"], d, seed,
                              agent.device)
                 out[f"{protocol}_{split}"] = float(r.mean())
                 out[f"{protocol}_{split}_tasks"] = r.tolist()
     return out
 
 
-def meta_batch_rows(cfg: Config, T: int, device) -> torch.Tensor:
-    """The training tasks of one meta-batch: drawn without replacement (cheetah_dir: its
-    meta_batch of 4 drawn with replacement from its 2 tasks, as official)."""
-    mb = cfg.meta_batch if cfg.env == "cheetah_dir" else min(cfg.meta_batch, T)
-    return torch.randint(T, (mb,), device=device) if mb > T else \
-        torch.randperm(T, device=device)[:mb]
-
-
-RESUME_FREE = ("threads", "bench")  # settings a run may be resumed with changed
-HEADLINE = ("given_context_train", "given_context_test", "one_shot_train", "one_shot_test")
-
-
-def train(cfg: Config, agent_cls=None, _interrupt_at: int | None = None) -> dict:
-    """Algorithm 2. Returns final.json's content. Resumes from <run>/ckpt.pt when present."""
-    cfg = resolve(cfg)
-    agent_cls = agent_cls or GENTLE
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
-    fam = envs.get_family(cfg.env)
-    device = torch.device(cfg.device)
-    out = run_dir(cfg, agent_cls.algo)
-    out.mkdir(parents=True, exist_ok=True)
-    set_seed(cfg.seed)
-    data = load_data(cfg, fam, device)
-    with torch.random.fork_rng(devices=[]):  # cached or not, the training stream is the same
-        torch.manual_seed(cfg.seed)
-        dyn = get_dynamics(cfg, fam, data["ctx"]) if cfg.relabel else None
-    agent = agent_cls(cfg, fam, device)
-    ckpt_path, it, t_train, t_eval, res = out / "ckpt.pt", 0, 0.0, 0.0, None
-    # baselines: fit what the encoder needs before training (CORRO's negative-sample generator,
-    # a pretrained encoder); on resume the checkpoint holds it
-    if hasattr(agent, "prepare") and not ckpt_path.exists():
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(cfg.seed + 300)
-            agent.prepare(data)
-    resolved = dataclasses.asdict(cfg)
-    if ckpt_path.exists():
-        ck = torch.load(ckpt_path, map_location=device, weights_only=False)
-        default = {f.name: f.default for f in dataclasses.fields(cfg)}  # for fields added
-        differ = sorted(k for k in resolved if k not in RESUME_FREE     # after the checkpoint
-                        and ck["config"].get(k, default[k]) != resolved[k])
-        if differ:
-            raise ValueError(f"{ckpt_path} was written with another configuration ("
-                             f"{', '.join(differ)} differ); use another --tag or --out-dir, or "
-                             f"delete {out}")
-        agent.load_state_dict(ck["agent"])
-        it, t_train, t_eval = ck["iteration"], ck["train_s"], ck["eval_s"]
-        torch.set_rng_state(ck["torch_rng"])
-        _truncate_csv(out / "metrics.csv", it)  # rows written after the checkpoint are redone
-        print(f"[{agent.algo}] resuming {out} from iteration {it}")
-    else:
-        save_json(out / "config.json", resolved)
-        if (out / "metrics.csv").exists():
-            (out / "metrics.csv").unlink()
-    T = len(data["train_ids"])
-    bar = tqdm(total=cfg.iterations, initial=it, desc=f"{agent.algo} {cfg.env}", unit="it",
-               file=sys.stdout, dynamic_ncols=True, mininterval=2.0)
-    while it < cfg.iterations:
-        t0 = time.time()
-        relabeled = relabel(data["ctx"], dyn, agent.tae, agent.policy, cfg, agent.policy_t) \
-            if cfg.relabel and hasattr(agent, "tae") else None
-        for _ in range(cfg.steps_per_iter):
-            if _interrupt_at is not None and agent.steps == _interrupt_at:
-                raise KeyboardInterrupt(f"simulated kill at step {agent.steps}")
-            rows = meta_batch_rows(cfg, T, device)
-            rl = data["train"].sample(rows, cfg.batch)
-            ctx = sample_context(data["ctx"], relabeled, rows, cfg)
-            info = agent.update(rl, ctx, rows)
-        it += 1
-        t_train += time.time() - t0
-        if it % cfg.eval_every == 0 or it == cfg.iterations:
-            t0 = time.time()
-            res = evaluate_all(agent, cfg, data, cfg.seed + 100)
-            t_eval += time.time() - t0
-            row = {"iteration": it, "grad_steps": agent.steps,
-                   **{k: res[k] for k in HEADLINE}, **info,
-                   "train_s": round(t_train, 1), "eval_s": round(t_eval, 1)}
-            _append_csv(out / "metrics.csv", row)
-            bar.set_postfix(gc_test=f"{res['given_context_test']:.2f}",
-                            os_test=f"{res['one_shot_test']:.2f}")
-            torch_save(ckpt_path, {"config": resolved, "agent": agent.state_dict(),
-                                   "iteration": it, "torch_rng": torch.get_rng_state(),
-                                   "train_s": t_train, "eval_s": t_eval})
-        bar.update(1)
-    bar.close()
-    if res is None:  # resumed after the last iteration: evaluate the final agent
-        res = evaluate_all(agent, cfg, data, cfg.seed + 100)
-    final = {**{k: res[k] for k in HEADLINE}, "per_task": {k: res[k + "_tasks"] for k in HEADLINE},
-             "iteration": it, "grad_steps": agent.steps, "env": cfg.env, "algo": agent.algo,
-             "seed": cfg.seed, "tag": cfg.tag,
-             # which datasets the run saw: seeds trained on re-collected data can be told apart
-             "data": {"train": fingerprint(data["train"]), "context": fingerprint(data["ctx"])}}
-    if not (out / "z_test.npz").exists():
-        save_representations(agent, cfg, data, out / "z_test.npz")
-    save_json(out / "final.json", final)
-    return final
-
-
-def _truncate_csv(path: Path, iteration: int):
-    if path.exists():
-        rows = list(csv.DictReader(open(path)))
-        keep = [r for r in rows if int(r["iteration"]) <= iteration]
-        if len(keep) != len(rows):
-            with open(path, "w", newline="") as f:
-                w = csv.DictWriter(f, fieldnames=list(rows[0]))
-                w.writeheader()
-                w.writerows(keep)
-
-
-def _append_csv(path: Path, row: dict):
-    new = not path.exists()
-    with open(path, "a", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(row))
-        if new:
-            w.writeheader()
-        w.writerow(row)
-
-
 @torch.no_grad()
-def save_representations(agent, cfg, data, path: Path, n: int = 400):
+def save_representations(agent, cfg: Shared, data, path: Path, n: int = 400):
     """Sec. 5.3: per test task, n task representations from online context (collected by the
     meta-policy with z = 0, then resampled with replacement, online_context transitions each)."""
     fam = agent.fam
     d = data["eval_test"]
     nz = normalizer(data["norm"], agent.device)
-    venv = envs.TaskVecEnv(cfg.env, d.task_ids, seed=cfg.seed + 200)
-    k = fam.hparams["online_context"]
+    venv = envs.TaskVecEnv(cfg.run.env, d.task_ids, seed=cfg.run.seed + 200)
+    k = fam.defaults.online_context
     T = len(d.task_ids)
     with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(cfg.seed + 200)
+        torch.manual_seed(cfg.run.seed + 200)
         pool = collect_online_context(agent, venv, k, nz, agent.device)        # [T, k, d]
         idx = torch.randint(k, (T, n, k), device=agent.device)
     rows = torch.arange(T, device=agent.device)[:, None, None]
     z = agent.infer_z(pool[rows, idx].reshape(T * n, k, -1)).view(T, n, -1)
-    atomic_write(path, lambda p: np.savez(open(p, "wb"), z=z.cpu().numpy(),
-                                          task=np.repeat(d.task_ids, n)))
+    bk.atomic_write(path, lambda p: np.savez(open(p, "wb"), z=z.cpu().numpy(),
+                                             task=np.repeat(d.task_ids, n)))
+
+
+# ---------------------------------------------------------------------------------------------
+# Running an experiment (bookkeeping, not the algorithm): data and caches, checkpoints, resume,
+# metrics, final.json, benchmarks, the command line. Shared with baselines.py.
+# ---------------------------------------------------------------------------------------------
+def load_data(cfg: Shared, fam, device):
+    """Expert data for the policy (and given-context evaluation), `context_data` for the
+    encoder. Collects the datasets first when they are missing."""
+    r = cfg.run
+    try:
+        expert = collect.load_dataset(r.env, "expert", r.data_dir)
+        ctx_ds = expert if cfg.data.context_data == "expert" else \
+            collect.load_dataset(r.env, cfg.data.context_data, r.data_dir)
+    except collect.DatasetError as e:
+        if not str(e).startswith("no dataset file"):
+            raise
+        print(f"[gentle] {e.args[0].split(';')[0]}: collecting the {r.env} datasets first "
+              f"(python collect.py --env {r.env} --data-dir {r.data_dir})")
+        c = collect.CollectConfig(env=r.env, data_dir=r.data_dir, seed=0, device=r.device,
+                                  steps=QUICK_COLLECT_STEPS if r.quick else 0)
+        collect.make_datasets(c, collect.train_experts(c))
+        return load_data(cfg, fam, device)
+    train_ids = fam.train_ids[:cfg.data.n_train_tasks]
+    obs = np.concatenate([expert.task(t)["obs"] for t in train_ids])
+    mean, std = obs.mean(0), np.sqrt(obs.var(0) + 1e-8)
+    mk = lambda ds, ids: TaskData(ds, ids, mean, std, device,  # noqa: E731
+                                  cfg.data.timeout_terminal)
+    return {"train": mk(expert, train_ids), "ctx": mk(ctx_ds, train_ids),
+            "eval_train": mk(expert, fam.train_ids), "eval_test": mk(expert, fam.test_ids),
+            "norm": (mean.astype(np.float32), std.astype(np.float32)), "train_ids": train_ids}
+
+
+def get_dynamics(cfg: Config, fam, data: TaskData) -> Dynamics:
+    """Dynamics ensembles cached per (family, dataset contents, seed, train tasks, dynamics
+    settings) and reused."""
+    s, h = cfg.dynamics, cfg.nets.hidden
+    settings = (h, s.ensemble, s.dyn_lr, s.dyn_batch, s.dyn_patience, s.dyn_max_epochs)
+    key = hashlib.sha1(repr(settings).encode()).hexdigest()[:6]
+    path = Path(cfg.run.data_dir) / cfg.run.env / (
+        f"dynamics_{cfg.data.context_data}_{bk.fingerprint(data.packed)}_seed{cfg.run.seed}_"
+        f"tasks{len(data.task_ids)}_h{h}_e{s.ensemble}_{key}.pt")
+    T = len(data.task_ids)
+    model = Dynamics(T, s.ensemble, fam.obs_dim, fam.act_dim, h,
+                     fam.defaults.use_next_obs).to(data.obs.device)
+    if path.exists():
+        model.load_state_dict(torch.load(path, map_location=data.obs.device))
+        return model.requires_grad_(False).eval()
+    t0 = time.time()
+    gen = torch.Generator().manual_seed(cfg.run.seed)
+    model = train_dynamics(data, s, h, fam, gen)
+    bk.torch_save(path, model.state_dict())
+    print(f"[gentle] dynamics: {T} tasks x {s.ensemble} members, {model.epochs} epochs, "
+          f"{time.time() - t0:.0f} s, holdout MSE {np.mean(model.holdout_mse):.4g} -> {path}")
+    return model
+
+
+RESUME_FREE = ("threads", "bench")  # settings a run may be resumed with changed
+
+
+def train(cfg: Shared, make=None, resolve_fn=None) -> dict:
+    """A whole run: data, dynamics models, Algorithm 2 with evaluations, checkpoints and
+    outputs. `make(cfg, fam, device) -> Agent` builds the agent (default: GENTLE). Returns
+    final.json's content; resumes from <run>/ckpt.pt when present."""
+    cfg = (resolve_fn or resolve)(cfg)
+    make = make or make_agent
+    r = cfg.run
+    if r.threads:
+        torch.set_num_threads(r.threads)
+    fam = envs.get_family(r.env)
+    device = torch.device(r.device)
+    data = load_data(cfg, fam, device)
+    bk.set_seed(r.seed)  # after loading: a run that first collects its datasets trains the same
+    with torch.random.fork_rng(devices=[]):  # cached or not, the training stream is the same
+        torch.manual_seed(r.seed)
+        relabels = isinstance(cfg, Config) and cfg.relabeling.relabel
+        dyn = get_dynamics(cfg, fam, data["ctx"]) if relabels else None
+    agent = make(cfg, fam, device)
+    out = bk.run_dir(r.out_dir, r.env, agent.algo, r.tag, r.seed)
+    out.mkdir(parents=True, exist_ok=True)
+    ckpt_path, metrics = out / "ckpt.pt", out / "metrics.csv"
+    resolved = bk.flat(cfg)
+    state = {"it": 0, "train_s": 0.0, "eval_s": 0.0, "res": None}
+    if ckpt_path.exists():
+        ck = torch.load(ckpt_path, map_location=device, weights_only=False)
+        differ = bk.config_mismatch(ck["config"], resolved, RESUME_FREE,
+                                    bk.flat(type(cfg)()))
+        if differ:
+            raise bk.UserError(f"{ckpt_path} was written with another configuration ("
+                             f"{', '.join(differ)} differ); use another --tag or --out-dir, or "
+                             f"delete {out}")
+        agent.load_state_dict(ck["agent"])
+        state.update(it=ck["iteration"], train_s=ck["train_s"], eval_s=ck["eval_s"])
+        torch.set_rng_state(ck["torch_rng"])
+        bk.truncate_csv(metrics, state["it"])  # rows written after the checkpoint are redone
+        print(f"[{agent.algo}] resuming {out} from iteration {state['it']}")
+    else:
+        # what the encoder needs before training (CORRO's negative-sample generator, a
+        # pretrained encoder); on resume the checkpoint holds it
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(r.seed + 300)
+            agent.encoder.prepare(data, agent.encoder_opt)
+        bk.save_json(out / "config.json", resolved)
+        if metrics.exists():
+            metrics.unlink()
+    bar = tqdm(total=cfg.schedule.iterations, initial=state["it"], desc=f"{agent.algo} {r.env}",
+               unit="it", file=sys.stdout, dynamic_ncols=True, mininterval=2.0)
+
+    def after_iteration(it: int, info: dict):
+        state["train_s"] += time.time() - state["t0"]
+        if it % cfg.evaluation.eval_every == 0 or it == cfg.schedule.iterations:
+            t0 = time.time()
+            res = state["res"] = evaluate_all(agent, cfg, data, r.seed + 100)
+            state["eval_s"] += time.time() - t0
+            bk.append_csv(metrics, {"iteration": it, "grad_steps": agent.steps,
+                                    **{k: res[k] for k in HEADLINE}, **info,
+                                    "train_s": round(state["train_s"], 1),
+                                    "eval_s": round(state["eval_s"], 1)})
+            bar.set_postfix(gc_test=f"{res['given_context_test']:.2f}",
+                            os_test=f"{res['one_shot_test']:.2f}")
+            bk.torch_save(ckpt_path, {"config": resolved, "agent": agent.state_dict(),
+                                      "iteration": it, "torch_rng": torch.get_rng_state(),
+                                      "train_s": state["train_s"], "eval_s": state["eval_s"]})
+        bar.update(1)
+        state["t0"] = time.time()
+
+    state["t0"] = time.time()
+    meta_train(agent, data, dyn, cfg, state["it"], after_iteration)
+    bar.close()
+    res = state["res"] or evaluate_all(agent, cfg, data, r.seed + 100)  # resumed at the end
+    final = {**{k: res[k] for k in HEADLINE}, "per_task": {k: res[k + "_tasks"] for k in HEADLINE},
+             "iteration": cfg.schedule.iterations, "grad_steps": agent.steps, "env": r.env,
+             "algo": agent.algo, "seed": r.seed, "tag": r.tag,
+             # which datasets the run saw: seeds trained on re-collected data can be told apart
+             "data": {"train": bk.fingerprint(data["train"].packed),
+                      "context": bk.fingerprint(data["ctx"].packed)}}
+    if not (out / "z_test.npz").exists():
+        save_representations(agent, cfg, data, out / "z_test.npz")
+    bk.save_json(out / "final.json", final)
+    return final
 
 
 def synthetic_data(family: str, n_per_task: int = 2000, seed: int = 0) -> collect.Dataset:
@@ -893,55 +1094,62 @@ def synthetic_data(family: str, n_per_task: int = 2000, seed: int = 0) -> collec
     return collect.Dataset(family, "expert", arrays, {})
 
 
-def steps_per_second(step, seconds: float) -> float:
-    """Calls of step() per second over `seconds`, after 5 warm-up calls."""
-    for _ in range(5):
-        step()
-    t0, k = time.perf_counter(), 0
-    while time.perf_counter() - t0 < seconds:
-        step()
-        k += 1
-    return k / (time.perf_counter() - t0)
+def bench_setup(cfg: Shared, make, device):
+    """An agent and synthetic data of `cfg`'s family at its sizes (benchmarks)."""
+    fam = envs.get_family(cfg.run.env)
+    m = np.zeros(fam.obs_dim, np.float32)
+    data = TaskData(synthetic_data(cfg.run.env), fam.train_ids, m, m + 1, device, True)
+    agent = make(cfg, fam, device)
+    return fam, data, agent
 
 
 def bench(family: str, seconds: float = 10.0, device="cpu", bf16: bool = False) -> float:
     """Gradient steps/s of Algorithm 2's inner step (TAE + TD3+BC, relabeled context) at the
     official sizes: meta-batch 10 x 256, the family's network width."""
-    cfg = resolve(Config(env=family, device=device, bf16=bf16))
-    fam = envs.get_family(family)
+    cfg = resolve(make_config(env=family, device=device, bf16=bf16))
     dev = torch.device(device)
-    ds = synthetic_data(family)
-    m = np.zeros(fam.obs_dim, np.float32)
-    data = TaskData(ds, fam.train_ids, m, m + 1, dev, True)
-    agent = GENTLE(cfg, fam, dev)
-    dyn = Dynamics(len(fam.train_ids), cfg.ensemble, fam.obs_dim, fam.act_dim, cfg.hidden,
-                   fam.hparams["use_next_obs"]).to(dev).eval()
-    rel = relabel(data, dyn, agent.tae, agent.policy, cfg)
-    T = len(fam.train_ids)
+    fam, data, agent = bench_setup(cfg, make_agent, dev)
+    dyn = Dynamics(len(fam.train_ids), cfg.dynamics.ensemble, fam.obs_dim, fam.act_dim,
+                   cfg.nets.hidden, fam.defaults.use_next_obs).to(dev).eval()
+    rel = relabel(data, dyn, agent.encoder, agent.backbone, cfg.relabeling)
+    T, sch = len(fam.train_ids), cfg.schedule
 
     def step():
-        rows = meta_batch_rows(cfg, T, dev)
-        agent.update(data.sample(rows, cfg.batch), sample_context(data, rel, rows, cfg), rows)
+        rows = meta_batch_rows(sch.meta_batch, T, dev)
+        agent.update(data.sample(rows, sch.batch),
+                     sample_context(data, rel, rows, sch.context, cfg.relabeling.relabel_frac),
+                     rows)
 
-    rate = steps_per_second(step, seconds)
-    print(f"{family}: {rate:.1f} gradient steps/s (meta-batch {min(cfg.meta_batch, T)} x "
-          f"{cfg.batch}, nets 3x{cfg.hidden}, {torch.get_num_threads()} threads, {device}"
+    rate = bk.steps_per_second(step, seconds)
+    print(f"{family}: {rate:.1f} gradient steps/s (meta-batch {min(sch.meta_batch, T)} x "
+          f"{sch.batch}, nets 3x{cfg.nets.hidden}, {torch.get_num_threads()} threads, {device}"
           f"{', bf16' if bf16 else ''})")
     return rate
 
 
-def main(cfg: Config, train_fn=None, bench_fn=None):
-    """CLI body shared with baselines.py: --bench at both official sizes, else train."""
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
-    if cfg.bench:
+def run_cli(cfg: Shared, train_fn=None, bench_fn=None):
+    """CLI body shared with baselines.py: --bench at both official sizes, else train. A
+    user's mistake found at run time (a bad dataset, a checkpoint of another configuration)
+    ends in one line and exit code 2."""
+    if cfg.run.threads:
+        torch.set_num_threads(cfg.run.threads)
+    if cfg.run.bench:
         for family in ("point_robot", "cheetah_vel"):
-            (bench_fn or bench)(family, device=cfg.device, bf16=cfg.bf16)
+            (bench_fn or bench)(family, device=cfg.run.device, bf16=cfg.run.bf16)
         return
-    final = (train_fn or train)(cfg)
-    print(f"[{final['algo']}] {cfg.env}: " + ", ".join(f"{k} {final[k]:.2f}" for k in HEADLINE))
+    try:
+        final = (train_fn or train)(cfg)
+    except (collect.DatasetError, bk.UserError) as e:
+        bk.fail(str(e))
+    print(f"[{final['algo']}] {cfg.run.env}: " + ", ".join(f"{k} {final[k]:.2f}"
+                                                           for k in HEADLINE))
+
+
+def main(argv=None):
+    """`python gentle.py [options]`: every option is checked before any work starts."""
+    run_cli(bk.cli(Config, argv, description="GENTLE meta-training (Algorithm 2).",
+                   checks=resolve, presets={"quick": QUICK}))
 
 
 if __name__ == "__main__":
-    main(parse_config(Config, description="GENTLE meta-training (Algorithm 2).",
-                      checks=resolve))
+    main()

@@ -233,7 +233,7 @@ def family_defaults(env: str) -> dict:
     """The ablation fields' defaults, as gentle.resolve fills them from envs.py."""
     fam = envs.FAMILIES[env]
     return {"objective": "recon", "relabel": True, "policy_relabel": True,
-            "ratio": f"1:{fam.hparams['n_aug_neg_tasks']}", "n_train_tasks": len(fam.train_ids),
+            "ratio": f"1:{fam.defaults.n_aug_neg_tasks}", "n_train_tasks": len(fam.train_ids),
             "context_data": "expert"}
 
 
@@ -267,6 +267,11 @@ OPT_IN_DEFAULTS = {**LATER_FIELDS, "corro_negatives": "generative"}
 KEY_FIELDS = ("env", "algo", "objective", "relabel", "policy_relabel", "ratio", "n_train_tasks",
               "context_data")
 # Fields that do not change a run's result (or are checked on their own: the budget).
+# GENTLE's own settings (gentle.py's TAE, relabeling and dynamics groups): the baselines'
+# configs do not have them (those written before 2026-12-16 carry them at unused values).
+GENTLE_ONLY = ("objective", "recon_weight", "relabel", "policy_relabel", "relabel_action",
+               "ratio", "relabel_size", "relabel_frac", "ensemble", "dyn_lr", "dyn_batch",
+               "dyn_patience", "dyn_max_epochs")
 RUN_FIELDS = ("seed", "tag", "device", "out_dir", "threads", "bench", "quick", "eval_every",
               "iterations", "steps_per_iter")
 
@@ -280,7 +285,7 @@ def run_cell_key(cfg: dict) -> tuple:
 
 
 # Settings outside the cells that our reported runs use, so the grid reruns those (BOReL:
-# the official schedule, encoder pretrained then frozen; README "Baselines").
+# the official schedule, encoder pretrained then frozen; docs/baselines.md).
 GRID_SETTINGS = {"borel": "--encoder-pretrain 2000"}
 
 
@@ -359,8 +364,8 @@ class Run:
     def settings(self) -> dict:
         """Every result-changing field that is not part of the cell key (fields added to the
         configs later read as the value that older runs used)."""
-        return {**LATER_FIELDS, **{k: v for k, v in self.config.items()
-                                   if k not in KEY_FIELDS + RUN_FIELDS}}
+        skip = KEY_FIELDS + RUN_FIELDS + (() if self.env_algo.endswith("/gentle") else GENTLE_ONLY)
+        return {**LATER_FIELDS, **{k: v for k, v in self.config.items() if k not in skip}}
 
 
 def load_runs(root: Path) -> list[Run]:

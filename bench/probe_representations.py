@@ -1,5 +1,5 @@
 """Probes of a finished run's task representation and of how its meta-policy uses it (the
-figures behind the README's CORRO discussion). For each run directory (with ckpt.pt):
+figures behind docs/baselines.md's CORRO discussion). For each run directory (with ckpt.pt):
 
   z spread   within-task RMS spread of z from C random expert transitions of a training task
              (C = 20, one point_robot episode, and 256, the training context) against the mean
@@ -22,6 +22,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import baselines  # noqa: E402
+import bookkeeping as bk  # noqa: E402
 import envs  # noqa: E402
 import gentle  # noqa: E402
 
@@ -29,13 +30,12 @@ import gentle  # noqa: E402
 def load_run(run: Path):
     ck = torch.load(run / "ckpt.pt", map_location="cpu", weights_only=False)
     algo = ck["config"].get("algo") or "gentle"
-    C = gentle.Config if algo == "gentle" else baselines.BaselineConfig
-    fields = C.__dataclass_fields__
-    cfg = C(**{k: v for k, v in ck["config"].items() if k in fields})
-    cfg = gentle.resolve(cfg) if algo == "gentle" else baselines.resolve(cfg)
-    fam = envs.get_family(cfg.env)
-    agent = (gentle.GENTLE if algo == "gentle" else baselines.AGENTS[algo])(
-        cfg, fam, torch.device("cpu"))
+    C, resolve, make = (gentle.Config, gentle.resolve, gentle.make_agent) if algo == "gentle" \
+        else (baselines.BaselineConfig, baselines.resolve, baselines.make_agent)
+    fields = set(bk.field_names(C))
+    cfg = resolve(bk.from_flat(C, **{k: v for k, v in ck["config"].items() if k in fields}))
+    fam = envs.get_family(cfg.run.env)
+    agent = make(cfg, fam, torch.device("cpu"))
     agent.load_state_dict(ck["agent"])
     return cfg, fam, agent
 
@@ -44,27 +44,28 @@ def load_run(run: Path):
 def probe(run: Path, n: int = 2000):
     cfg, fam, agent = load_run(run)
     data = gentle.load_data(cfg, fam, torch.device("cpu"))
-    d, use_next = data["train"], fam.hparams["use_next_obs"]
+    d, use_next = data["train"], fam.defaults.use_next_obs
+    policy, critics = agent.backbone.policy, agent.backbone.critics
     T = len(d.task_ids)
     rows = torch.arange(T)
 
     def z_of(C):  # z of every training task from C random expert transitions -> [T, m]
         return agent.infer_z(gentle.context_of(d.gather(rows, d.index(rows, C)), use_next))
 
-    print(f"{run} ({agent.algo}, {cfg.env}, {T} training tasks)")
-    for C in (fam.max_steps, cfg.context):
+    print(f"{run} ({agent.algo}, {cfg.run.env}, {T} training tasks)")
+    for C in (fam.max_steps, cfg.schedule.context):
         zs = torch.stack([z_of(C) for _ in range(200)], 1)                   # [T, 200, m]
         within = zs.var(1).sum(-1).mean().sqrt()
         cent = zs.mean(1)
         between = torch.cdist(cent, cent)[~torch.eye(T, dtype=torch.bool)].mean()
         print(f"  z spread, C={C}: within-task {within:.3f}, between centroids {between:.3f}"
               f" (ratio {within / between:.3f}), mean |z| {cent.norm(dim=-1).mean():.3f}")
-    z = z_of(cfg.context)                                                    # [T, m]
-    if cfg.env == "point_robot":  # is the goal a linear function of z, beyond the train tasks?
+    z = z_of(cfg.schedule.context)                                           # [T, m]
+    if cfg.run.env == "point_robot":  # is the goal a linear function of z, beyond the train tasks?
         dt = data["eval_test"]
         rt = torch.arange(len(dt.task_ids))
-        z_test = agent.infer_z(gentle.context_of(dt.gather(rt, dt.index(rt, cfg.context)),
-                                                 use_next))
+        ctx_t = dt.gather(rt, dt.index(rt, cfg.schedule.context))
+        z_test = agent.infer_z(gentle.context_of(ctx_t, use_next))
         goal = lambda ids: torch.tensor([fam.tasks[t]["goal"] for t in ids])  # noqa: E731
         ones = lambda x: torch.cat([x, torch.ones(len(x), 1)], 1)  # noqa: E731
         w = torch.linalg.lstsq(ones(z), goal(d.task_ids)).solution           # [m+1, 2]
@@ -76,17 +77,18 @@ def probe(run: Path, n: int = 2000):
     expand = lambda zz: zz[:, None].expand(-1, n, -1)  # noqa: E731
     for name, zz in (("own z", z), ("other task's z", z.roll(1, 0)),
                      ("z = 0", torch.zeros_like(z))):
-        a = agent.policy(b["obs"], expand(zz), deterministic=True)
-        q = agent.critics(b["obs"], a, expand(zz)).min(0).values.mean()
+        a = policy(b["obs"], expand(zz), deterministic=True)
+        q = critics(b["obs"], a, expand(zz)).min(0).values.mean()
         print(f"  z use, {name:>14}: |pi - a_data| {(a - b['act']).abs().mean():.3f}, "
               f"Q(s, pi) {q:.2f}")
-    q_data = agent.critics(b["obs"], b["act"], expand(z)).min(0).values.mean()
+    q_data = critics(b["obs"], b["act"], expand(z)).min(0).values.mean()
     print(f"  z use, Q(s, a_data) with own z: {q_data:.2f}")
-    if getattr(agent, "cvae", None) is not None:  # its weights come from the checkpoint
-        gap = baselines.negative_gap(agent.cvae, data["ctx"])
+    cvae = getattr(agent.encoder, "cvae", None)
+    if cvae is not None:  # its weights come from the checkpoint
+        gap = baselines.negative_gap(cvae, data["ctx"])
         print(f"  negatives: CVAE mean |r~ - r| {gap['mean_abs_gap']:.3f}, std at a fixed "
               f"(s, a) {gap['std_at_sa']:.3f}")
-        if cfg.env == "point_robot":
+        if cfg.run.env == "point_robot":
             c = data["ctx"]
             mean, std = (torch.as_tensor(x) for x in data["norm"])
             goals = torch.tensor([fam.tasks[t]["goal"] for t in c.task_ids])  # [T, 2]

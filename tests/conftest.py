@@ -17,3 +17,14 @@ def tiny_data(tmp_path_factory):
                                     "eval_episodes=2")
     collect.make_datasets(cfg, collect.train_experts(cfg))
     return d
+
+
+def run_main(main, argv, capsys):
+    """A script's main(argv) in-process -> (exit code, stderr)."""
+    capsys.readouterr()
+    try:
+        main(argv)
+        code = 0
+    except SystemExit as e:
+        code = e.code
+    return code, capsys.readouterr().err

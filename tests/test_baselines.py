@@ -12,8 +12,11 @@ import pytest
 import torch
 
 import baselines
+import bookkeeping as bk
 import envs
 import gentle
+from conftest import run_main
+from test_gentle import kill_at_step
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = dict(iterations=4, steps_per_iter=10, eval_every=2, batch=32, context=32, hidden=32,
@@ -21,11 +24,11 @@ TINY = dict(iterations=4, steps_per_iter=10, eval_every=2, batch=32, context=32,
 
 
 def setup(tiny_data, algo, **kw):
-    cfg = baselines.resolve(baselines.BaselineConfig(algo=algo, data_dir=str(tiny_data),
+    cfg = baselines.resolve(baselines.make_config(algo=algo, data_dir=str(tiny_data),
                                                      **{**TINY, **kw}))
-    fam = envs.get_family(cfg.env)
+    fam = envs.get_family(cfg.run.env)
     data = gentle.load_data(cfg, fam, torch.device("cpu"))
-    agent = baselines.AGENTS[algo](cfg, fam, torch.device("cpu"))
+    agent = baselines.make_agent(cfg, fam, torch.device("cpu"))
     return cfg, fam, data, agent
 
 
@@ -60,8 +63,8 @@ def test_focal_meta_batch_has_positive_pairs(tiny_data, monkeypatch):
     monkeypatch.setattr(baselines, "focal_loss",
                         lambda z, labels, w: seen.append((z, labels)) or loss_fn(z, labels, w))
     rows = torch.randperm(10)                              # the harness: each task once
-    ctx = data["ctx"].sample(rows, cfg.context)
-    loss, z = agent.context_loss(ctx, rows)
+    ctx = data["ctx"].sample(rows, cfg.schedule.context)
+    loss, z, _ = agent.encoder.loss(ctx, rows)
     zs, labels = seen[0]
     assert zs.shape == (20, 5) and (torch.bincount(labels, minlength=10) == 2).all()
     i, j, same = baselines.focal_pairs(labels)
@@ -131,27 +134,29 @@ def test_corro_cvae_fits_on_training_tasks_only_and_is_cached(tiny_data, tmp_pat
     fit = baselines.fit_cvae
     monkeypatch.setattr(baselines, "fit_cvae",
                         lambda d, *a: seen.append(d.task_ids) or fit(d, *a))
-    monkeypatch.setattr(agent, "cvae_path", lambda d: tmp_path / f"cvae{len(d.task_ids)}.pt")
-    agent.prepare(data)
+    enc = agent.encoder
+    monkeypatch.setattr(enc, "cvae_path", lambda d: tmp_path / f"cvae{len(d.task_ids)}.pt")
+    enc.prepare(data, agent.encoder_opt)
     assert seen == [[0, 1, 2, 3, 4, 5]] and (tmp_path / "cvae6.pt").exists()
-    trained = {k: v.clone() for k, v in agent.cvae.state_dict().items()}
+    trained = {k: v.clone() for k, v in enc.cvae.state_dict().items()}
     # a fresh agent loads the cached model instead of fitting again
-    agent2 = baselines.CORRO(cfg, fam, torch.device("cpu"))
-    monkeypatch.setattr(agent2, "cvae_path", lambda d: tmp_path / f"cvae{len(d.task_ids)}.pt")
-    agent2.prepare(data)
+    agent2 = baselines.make_agent(cfg, fam, torch.device("cpu"))
+    monkeypatch.setattr(agent2.encoder, "cvae_path",
+                        lambda d: tmp_path / f"cvae{len(d.task_ids)}.pt")
+    agent2.encoder.prepare(data, agent2.encoder_opt)
     assert len(seen) == 1
-    for k, v in agent2.cvae.state_dict().items():
+    for k, v in agent2.encoder.cvae.state_dict().items():
         torch.testing.assert_close(v, trained[k])
-    assert "cvae" in agent2.state_dict()
+    assert any(k.startswith("cvae.") for k in agent2.state_dict()["encoder"])
 
 
 def test_cvae_fit_lowers_its_loss(tiny_data):
     cfg, fam, data, agent = setup(tiny_data, "corro", cvae_epochs=10)
     d = data["ctx"]
     torch.manual_seed(0)
-    model = baselines.fit_cvae(d, False, cfg)
+    model = baselines.fit_cvae(d, False, cfg.corro, cfg.nets.lr)
     torch.manual_seed(0)
-    fresh = baselines.CVAE(2, 2, 1, cfg.cvae_hidden, cfg.cvae_latent)
+    fresh = baselines.CVAE(2, 2, 1, cfg.corro.cvae_hidden, cfg.corro.cvae_latent)
     b = d.sample(torch.arange(10), 200)
     x, y = torch.cat([b["obs"], b["act"]], -1), b["rew"][..., None]
     with torch.no_grad():
@@ -181,8 +186,8 @@ def toy_batch(T=2, C=16, use_next_obs=False):
 
 
 def small_vae(use_next_obs=False):
-    cfg = baselines.BaselineConfig(borel_gru=32, borel_decoder_hidden=32)
-    return baselines.BOReLVAE(2, 2, 5, cfg, use_next_obs)
+    return torch.nn.ModuleDict({"enc": baselines.BeliefEncoder(2, 2, 5, 32, use_next_obs),
+                                "dec": baselines.BeliefDecoder(2, 2, 5, 32, use_next_obs)})
 
 
 @pytest.mark.parametrize("use_next_obs", [False, True])
@@ -247,38 +252,39 @@ def test_borel_reconstruction_falls_on_toy(use_next_obs):
 # ---------------------------------------------------------------------------------------------
 # End to end, resume, CLI
 # ---------------------------------------------------------------------------------------------
+@pytest.mark.slow
 @pytest.mark.parametrize("algo", ["focal", "corro", "borel"])
 def test_end_to_end_outputs(tiny_data, tmp_path, monkeypatch, algo):
     def no_dynamics(*a):
         raise AssertionError("a baseline must not train or load dynamics models")
     monkeypatch.setattr(gentle, "get_dynamics", no_dynamics)
     small = {"borel": dict(borel_gru=32)}.get(algo, {})  # the GRU dominates evaluation time
-    final = baselines.train(baselines.BaselineConfig(algo=algo, data_dir=str(tiny_data),
-                                                     out_dir=str(tmp_path), **TINY, **small))
+    final = baselines.train(baselines.make_config(algo=algo, data_dir=str(tiny_data),
+                                                  out_dir=str(tmp_path), **TINY, **small))
     run = tmp_path / f"point_robot/{algo}/default/seed0"
     for f in ("config.json", "metrics.csv", "final.json", "ckpt.pt", "z_test.npz"):
         assert (run / f).exists(), f
     assert final["algo"] == algo and all(np.isfinite(final[k]) for k in gentle.HEADLINE)
     assert json.loads((run / "final.json").read_text()) == final
     cfg = json.loads((run / "config.json").read_text())
-    assert cfg["algo"] == algo and cfg["relabel"] is False
+    assert cfg["algo"] == algo and "relabel" not in cfg and "recon_weight" not in cfg
     rows = (run / "metrics.csv").read_text().strip().splitlines()
     assert len(rows) == 1 + 2 and "context_loss" in rows[0]
     z = np.load(run / "z_test.npz")
     assert z["z"].shape == (10, 400, 5) and list(np.unique(z["task"])) == list(range(10, 20))
     ck = torch.load(run / "ckpt.pt", weights_only=False)
     assert "encoder" in ck["agent"] and "tae" not in ck["agent"]
-    assert not hasattr(baselines.AGENTS[algo](baselines.resolve(baselines.BaselineConfig(
-        algo=algo)), envs.get_family("point_robot"), torch.device("cpu")), "tae")
+    assert not baselines.AGENTS[algo].relabels
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("extra", [{}, {"encoder_pretrain": 20}])
-def test_resume_equals_uninterrupted(tiny_data, tmp_path, extra):
+def test_resume_equals_uninterrupted(tiny_data, tmp_path, extra, monkeypatch):
     kw = dict(algo="corro", data_dir=str(tiny_data), **TINY, **extra)
-    final = baselines.train(baselines.BaselineConfig(out_dir=str(tmp_path / "a"), **kw))
-    cfg_b = baselines.BaselineConfig(out_dir=str(tmp_path / "b"), **kw)
+    final = baselines.train(baselines.make_config(out_dir=str(tmp_path / "a"), **kw))
+    cfg_b = baselines.make_config(out_dir=str(tmp_path / "b"), **kw)
     with pytest.raises(KeyboardInterrupt):
-        baselines.train(cfg_b, _interrupt_at=30)
+        kill_at_step(monkeypatch, 30, lambda: baselines.train(cfg_b))
     run_b = tmp_path / "b/point_robot/corro/default/seed0"
     assert torch.load(run_b / "ckpt.pt", weights_only=False)["iteration"] == 2
     assert baselines.train(cfg_b) == final
@@ -292,29 +298,28 @@ def test_encoder_pretrain_lowers_its_loss_then_freezes(tiny_data, algo):
     cfg, fam, data, agent = setup(tiny_data, algo, encoder_pretrain=60)
     rows = torch.arange(10)
     torch.manual_seed(1)
-    ctx = data["ctx"].sample(rows, cfg.context)
+    ctx = data["ctx"].sample(rows, cfg.schedule.context)
 
-    def enc_loss():
+    def enc_loss(encoder):
         torch.manual_seed(2)  # the same CORRO anchors and negatives before and after
         with torch.no_grad():
-            return agent.encoder_loss(ctx, rows)[0].item()
+            return encoder.objective(ctx, rows)[0].item()
 
-    agent.prepare(data, cache=False)
-    after = enc_loss()
-    fresh = baselines.AGENTS[algo](cfg, fam, torch.device("cpu"))
-    fresh.cvae = agent.cvae if algo == "corro" else None
-    torch.manual_seed(2)
-    with torch.no_grad():
-        before = fresh.encoder_loss(ctx, rows)[0].item()
-    assert after < before
+    fresh = baselines.make_agent(cfg, fam, torch.device("cpu")).encoder
+    fresh.load_state_dict(agent.encoder.state_dict())
+    kw = {"cache": False} if algo == "corro" else {}
+    agent.encoder.prepare(data, agent.encoder_opt, **kw)
+    if algo == "corro":
+        fresh.cvae.load_state_dict(agent.encoder.cvae.state_dict())
+    assert enc_loss(agent.encoder) < enc_loss(fresh)
     enc = [p.clone() for p in agent.encoder.parameters()]
-    pol = [p.clone() for p in agent.policy.parameters()]
+    pol = [p.clone() for p in agent.backbone.policy.parameters()]
     for _ in range(2):
-        info = agent.update(data["train"].sample(rows, cfg.batch), ctx, rows)
+        info = agent.update(data["train"].sample(rows, cfg.schedule.batch), ctx, rows)
     assert info["context_loss"] == 0.0
     assert all(torch.equal(a, b) for a, b in zip(enc, agent.encoder.parameters()))
-    assert any(not torch.equal(a, b) for a, b in zip(pol, agent.policy.parameters()))
-    torch.testing.assert_close(agent.context_loss(ctx, rows)[1],
+    assert any(not torch.equal(a, b) for a, b in zip(pol, agent.backbone.policy.parameters()))
+    torch.testing.assert_close(agent.encoder.loss(ctx, rows)[1],
                                agent.infer_z(gentle.context_of(ctx, False)))
 
 
@@ -322,13 +327,27 @@ def test_encoder_pretrain_lowers_its_loss_then_freezes(tiny_data, algo):
     (["--algo", "sac"], "--algo 'sac': choose one of focal, corro, borel"),
     ([], "--algo is required: choose one of focal, corro, borel"),
     (["--algo", "corro", "--corro-negatives", "gan"], "--corro-negatives 'gan'"),
-    (["--algo", "focal", "--relabel"], "--relabel: the baselines use real context only"),
-    (["--algo", "borel", "--encoder-pretrain", "-5"], "--encoder-pretrain must be >= 0, got -5"),
+    (["--algo", "focal", "--relabel"], "Unrecognized options: --relabel"),
+    (["--algo", "focal", "--recon-weight", "1"], "Unrecognized options: --recon-weight"),
+    (["--algo", "borel", "--encoder-pretrain", "-5"], "--encoder-pretrain -5: must be >= 0"),
+    (["--algo", "corro", "--corro-negs", "0"], "--corro-negs 0: must be positive"),
+    (["--algo", "focal", "--lr", "-1"], "--lr -1.0: must be positive"),
+    (["--algo", "focal", "--quick", "--iterations", "5"], "--quick sets iterations=30"),
 ])
-def test_cli_errors(args, msg):
-    p = subprocess.run([sys.executable, str(ROOT / "baselines.py"), *args], capture_output=True,
-                       text=True, cwd=ROOT)
-    assert p.returncode == 2 and msg in p.stderr and "Traceback" not in p.stderr, p.stderr
+def test_cli_errors(args, msg, tmp_path, capsys):
+    code, err = run_main(baselines.main, ["--data-dir", str(tmp_path / "d"), *args], capsys)
+    assert code == 2 and msg in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "d").exists()
+
+
+def test_cli_smoke_subprocess():
+    """--help names every option of the baselines (and none of GENTLE's own)."""
+    p = subprocess.run([sys.executable, str(ROOT / "baselines.py"), "--algo", "focal", "--help"],
+                       capture_output=True, text=True, cwd=ROOT)
+    assert p.returncode == 0
+    for name in bk.field_names(baselines.BaselineConfig):
+        assert "--" + name.replace("_", "-") in p.stdout, name
+    assert "--recon-weight" not in p.stdout and "--ratio" not in p.stdout
 
 
 def test_negative_gap_measures_how_far_negatives_fall_from_the_anchor(tiny_data):

@@ -1,5 +1,6 @@
 """collect.py: batched SAC, resumable expert training, dataset format and loader errors."""
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -11,6 +12,7 @@ import torch
 
 import collect
 import envs
+from conftest import run_main
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = "hidden=32,batch=64,seed_steps=200,eval_every=300,eval_episodes=2"
@@ -69,6 +71,7 @@ def test_critic_head_fast_path_equals_bmm():
 
 
 # ---------------------------------------------------------------------- learning + datasets
+@pytest.mark.slow
 def test_sac_learns_point_robot_tiny_budget(tmp_path):
     cfg = tiny_cfg(tmp_path, steps=1500)
     run = collect.train_experts(cfg)
@@ -90,12 +93,21 @@ def test_sac_learns_point_robot_tiny_budget(tmp_path):
     assert sorted(set(mixed.task(3)["episode"])) == list(range(5))
 
 
+@pytest.mark.slow
 def test_interrupted_run_resumes_identically(tmp_path):
     a = tiny_cfg(tmp_path / "a", checkpoint_every=200)
     collect.make_datasets(a, collect.train_experts(a))
     b = tiny_cfg(tmp_path / "b", checkpoint_every=200)
-    with pytest.raises(KeyboardInterrupt):
-        collect.train_experts(b, _interrupt_at=450)  # killed between checkpoints 400 and 600
+    update = collect.SAC.update
+
+    def dying(self, **batch):  # killed at env step 450, between checkpoints 400 and 600
+        if self.updates == 450 - 200:  # (updates start after the 200 seed steps)
+            raise KeyboardInterrupt("simulated kill")
+        return update(self, **batch)
+
+    with pytest.MonkeyPatch.context() as m, pytest.raises(KeyboardInterrupt):
+        m.setattr(collect.SAC, "update", dying)
+        collect.train_experts(b)
     ck = torch.load(tmp_path / "b/point_robot/sac/ckpt.pt", weights_only=False)
     assert ck["step"] == 400
     collect.make_datasets(b, collect.train_experts(b))
@@ -110,6 +122,7 @@ def test_interrupted_run_resumes_identically(tmp_path):
             np.testing.assert_array_equal(da.arrays[k], db.arrays[k])
 
 
+@pytest.mark.slow
 def test_rerun_with_other_settings_is_refused(tmp_path):
     cfg = tiny_cfg(tmp_path, steps=300)
     collect.train_experts(cfg)
@@ -118,12 +131,17 @@ def test_rerun_with_other_settings_is_refused(tmp_path):
 
 
 def test_choose_checkpoints():
-    hist = {"step": [100, 200, 300, 400, 500], "random": [-20.0, -10.0],
-            "returns": [[-19, -9], [-15, -8], [-11, -6], [-6, -3], [-5, -2]]}
-    assert collect.choose_checkpoints(hist, "expert") == [[500], [500]]
-    # midpoints: task 0 (-20 + -5) / 2 = -12.5 -> -11 @300; task 1 (-10 + -2) / 2 = -6 -> 300
-    assert collect.choose_checkpoints(hist, "medium") == [[300], [300]]
-    assert collect.choose_checkpoints(hist, "mixed") == [[100, 200, 300, 400, 500]] * 2
+    """Tasks that pick different snapshots for `medium`, and more snapshots than `mixed` uses."""
+    steps = [100, 200, 300, 400, 500, 600, 700, 800]
+    hist = {"step": steps, "random": [-20.0, -10.0, -30.0],
+            "returns": np.array([[-19, -17, -15, -13, -11, -8, -6, -5],        # task 0
+                                 [-9.5, -6.2, -5, -4, -3, -2.5, -2.2, -2],     # task 1
+                                 [-29, -28, -27, -26, -25, -21, -18, -10]]).T.tolist()}
+    assert collect.choose_checkpoints(hist, "expert") == [[800]] * 3
+    # midpoints of random and final return: -12.5 -> -13 @400; -6 -> -6.2 @200; -20 -> -21 @600
+    assert collect.choose_checkpoints(hist, "medium") == [[400], [200], [600]]
+    # 20/40/60/80/100 % of 800 steps = 160, 320, 480, 640, 800 -> the nearest snapshots
+    assert collect.choose_checkpoints(hist, "mixed") == [[200, 300, 500, 600, 800]] * 3
 
 
 # ------------------------------------------------------------------------- dataset format
@@ -202,13 +220,31 @@ def test_dataset_errors(tmp_path):
     (["--preset", "gpu"], "unknown preset 'gpu'"),
     (["--steps", "-5"], "must be >= 0"),
 ])
-def test_cli_errors(args, msg, tmp_path):
-    p = subprocess.run([sys.executable, str(ROOT / "collect.py"), "--data-dir", str(tmp_path),
-                        *args], capture_output=True, text=True, cwd=ROOT)
-    assert p.returncode == 2 and msg in p.stderr and "Traceback" not in p.stderr, p.stderr
+def test_cli_errors(args, msg, tmp_path, capsys):
+    code, err = run_main(collect.main, ["--data-dir", str(tmp_path / "d"), *args], capsys)
+    assert code == 2 and msg in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "d").exists()  # refused before any work
 
 
-def test_bench_prints_ratio(capsys):
-    batched, sequential = collect.bench(n_tasks=2, obs_dim=3, act_dim=2, seconds=0.05)
-    assert batched > 0 and sequential > 0
-    assert f"speed-up: {batched / sequential:.2f}x" in capsys.readouterr().out
+def test_cli_smoke_subprocess(tmp_path):
+    """The script as a user runs it: --help documents every option; a bad value exits 2."""
+    p = subprocess.run([sys.executable, str(ROOT / "collect.py"), "--help"], capture_output=True,
+                       text=True, cwd=ROOT)
+    assert p.returncode == 0
+    for f in dataclasses.fields(collect.CollectConfig):
+        assert "--" + f.name.replace("_", "-") in p.stdout, f.name
+    p = subprocess.run([sys.executable, str(ROOT / "collect.py"), "--seed", "-1"],
+                       capture_output=True, text=True, cwd=ROOT)
+    assert p.returncode == 2 and p.stderr.strip() == "collect.py: error: --seed -1: must be >= 0"
+
+
+def test_bench_rates_are_per_round_of_all_tasks(monkeypatch, capsys):
+    """On a clock that advances 1 s per reading both loops run 2 updates in 4 s; a batched
+    update serves all n tasks, a sequential one a single task: a speed-up of exactly n."""
+    clock = iter(range(10_000))
+    monkeypatch.setattr(collect.time, "perf_counter", lambda: float(next(clock)))
+    batched, sequential = collect.bench(n_tasks=3, obs_dim=3, act_dim=2, hidden=8, batch=4,
+                                        seconds=2.5)
+    assert batched == 0.5 and sequential == pytest.approx(0.5 / 3)
+    out = capsys.readouterr().out
+    assert "speed-up: 3.00x" in out and "(2 task-updates/s)" in out

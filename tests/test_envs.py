@@ -317,7 +317,10 @@ def test_point_robot_oracle_is_best():
 
     oracle, last = episode(lambda o: envs.point_robot_oracle(o, goals))
     still, _ = episode(lambda o: np.zeros_like(o))
-    rnd, _ = episode(lambda o: np.random.default_rng(0).uniform(-1, 1, o.shape))
+    rng = np.random.default_rng(0)  # one stream: a fresh random action every step
+    seen = []
+    rnd, _ = episode(lambda o: seen.append(rng.uniform(-1, 1, o.shape)) or seen[-1])
+    assert len({a.tobytes() for a in seen}) == fam.max_steps  # not one constant action
     assert np.all(oracle > still) and np.all(oracle > rnd)
     # after 20 steps it sits on the goal (the farthest start is < 2.9 away, 20 * 0.1 * sqrt 2)
     np.testing.assert_allclose(last, goals, atol=1e-6)

@@ -1,6 +1,9 @@
 """gentle.py: relabeling counts and actions, TAE, protocols, outputs and resume, CLI errors."""
 
+import hashlib
 import json
+import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -9,8 +12,11 @@ import numpy as np
 import pytest
 import torch
 
+import bookkeeping as bk
+import collect
 import envs
 import gentle
+from conftest import run_main
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = dict(iterations=4, steps_per_iter=10, eval_every=2, relabel_size=128, batch=32,
@@ -18,19 +24,25 @@ TINY = dict(iterations=4, steps_per_iter=10, eval_every=2, relabel_size=128, bat
 
 
 def setup(tiny_data, **kw):
-    cfg = gentle.resolve(gentle.Config(data_dir=str(tiny_data), **{**TINY, **kw}))
-    fam = envs.get_family(cfg.env)
+    cfg = gentle.resolve(gentle.make_config(data_dir=str(tiny_data), **{**TINY, **kw}))
+    fam = envs.get_family(cfg.run.env)
     data = gentle.load_data(cfg, fam, torch.device("cpu"))
-    agent = gentle.GENTLE(cfg, fam, torch.device("cpu"))
+    agent = gentle.make_agent(cfg, fam, torch.device("cpu"))
     return cfg, fam, data, agent
 
 
+def relabel(data, agent, cfg, model=None):
+    return gentle.relabel(data["ctx"], model or MeanModel(), agent.encoder, agent.backbone,
+                          cfg.relabeling)
+
+
 class MeanModel:
-    """A stand-in dynamics model: r = sum(a), s' = s."""
+    """A stand-in dynamics model that differs per task: M_i (row i) gives r = sum(a) + 10 i."""
     use_next_obs = False
 
     def predict(self, obs, act):
-        return act.sum(-1), None
+        i = torch.arange(obs.shape[0], dtype=act.dtype)[:, None]
+        return act.sum(-1) + 10 * i, None
 
 
 @pytest.mark.parametrize("ratio,n1,n2", [("1:3", 32, 96), ("1:0", 128, 0), ("1:1", 64, 64),
@@ -38,7 +50,7 @@ class MeanModel:
 def test_relabel_ratio_is_exact(tiny_data, ratio, n1, n2):
     cfg, fam, data, agent = setup(tiny_data, ratio=ratio)
     torch.manual_seed(0)
-    out = gentle.relabel(data["ctx"], MeanModel(), agent.tae, agent.policy, cfg)
+    out = relabel(data, agent, cfg)
     src = out["src"]
     assert (out["n_ego"], out["n_other"]) == (n1, n2) and src.shape == (10, 128)
     for i in range(10):
@@ -53,46 +65,50 @@ def test_relabel_ratio_is_exact(tiny_data, ratio, n1, n2):
 
 def test_relabel_actions_come_from_current_policy(tiny_data):
     cfg, fam, data, agent = setup(tiny_data)
+    policy, policy_t = agent.backbone.policy, agent.backbone.policy_t
     with torch.no_grad():  # make the Gaussian's std vanish: samples == tanh(mu)
-        agent.policy.trunk[-1].bias[fam.act_dim:] = -100.0
+        policy.trunk[-1].bias[fam.act_dim:] = -100.0
     seen = []
-    encode = agent.tae.encode
-    agent.tae.encode = lambda ctx: seen.append(encode(ctx)) or seen[-1]  # record z_i
-    out = gentle.relabel(data["ctx"], MeanModel(), agent.tae, agent.policy, cfg)
+    infer = agent.encoder.infer
+    agent.encoder.infer = lambda ctx: seen.append(infer(ctx)) or seen[-1]  # record z_i
+    out = relabel(data, agent, cfg)
     z = seen[0]
     assert z.shape == (10, 5) and not torch.allclose(z[0], z[1])  # one z per task
-    want = agent.policy(out["obs"], z[:, None].expand(-1, 128, -1), deterministic=True)
+    want = policy(out["obs"], z[:, None].expand(-1, 128, -1), deterministic=True)
     torch.testing.assert_close(out["act"], want, rtol=1e-5, atol=1e-5)
-    torch.testing.assert_close(out["rew"], want.sum(-1))  # labels come from the model
+    # labels come from the target task's model M_i, also for states of other tasks
+    torch.testing.assert_close(out["rew"], want.sum(-1) + 10 * torch.arange(10.0)[:, None])
+    assert (out["src"] != torch.arange(10)[:, None]).any()
     # a changed policy changes the relabeled actions (no stale copy)
     with torch.no_grad():
-        agent.policy.trunk[-1].bias[:fam.act_dim] += 1.0
-    out2 = gentle.relabel(data["ctx"], MeanModel(), agent.tae, agent.policy, cfg)
+        policy.trunk[-1].bias[:fam.act_dim] += 1.0
+    out2 = relabel(data, agent, cfg)
     assert not torch.allclose(out2["act"], out["act"])
     # 'mean' (official code) relabels with tanh(mu) exactly; 'sample' (paper) draws from pi
     with torch.no_grad():
-        agent.policy.trunk[-1].bias[fam.act_dim:] = 0.0               # std 1 again
-    cfg_m = gentle.resolve(gentle.Config(data_dir=str(tiny_data), relabel_action="mean", **TINY))
+        policy.trunk[-1].bias[fam.act_dim:] = 0.0               # std 1 again
+    cfg_m = gentle.resolve(gentle.make_config(data_dir=str(tiny_data), relabel_action="mean",
+                                              **TINY))
     for c, is_mean in ((cfg_m, True), (cfg, False)):
-        o = gentle.relabel(data["ctx"], MeanModel(), agent.tae, agent.policy, c)
-        mu = agent.policy(o["obs"], seen[-1][:, None].expand(-1, 128, -1), deterministic=True)
+        o = relabel(data, agent, c)
+        mu = policy(o["obs"], seen[-1][:, None].expand(-1, 128, -1), deterministic=True)
         assert torch.allclose(o["act"], mu, atol=1e-6) == is_mean
     # 'official' (official code): the target policy's tanh(mu), conditioned on the z of the task
     # the probing state comes from (not the target task's)
-    cfg_o = gentle.resolve(gentle.Config(data_dir=str(tiny_data), relabel_action="official",
-                                         **TINY))
+    cfg_o = gentle.resolve(gentle.make_config(data_dir=str(tiny_data),
+                                              relabel_action="official", **TINY))
     with torch.no_grad():
-        agent.policy_t.trunk[-1].bias[:fam.act_dim] -= 0.5   # target != current policy
-    o = gentle.relabel(data["ctx"], MeanModel(), agent.tae, agent.policy, cfg_o, agent.policy_t)
+        policy_t.trunk[-1].bias[:fam.act_dim] -= 0.5   # target != current policy
+    o = relabel(data, agent, cfg_o)
     z_o = seen[-1]
     assert (o["src"] != torch.arange(10)[:, None]).any()
-    torch.testing.assert_close(o["act"], agent.policy_t(o["obs"], z_o[o["src"]],
-                                                        deterministic=True))
-    assert not torch.allclose(o["act"], agent.policy(o["obs"], z_o[:, None].expand(-1, 128, -1),
-                                                     deterministic=True), atol=1e-3)
+    torch.testing.assert_close(o["act"], policy_t(o["obs"], z_o[o["src"]], deterministic=True))
+    assert not torch.allclose(o["act"], policy(o["obs"], z_o[:, None].expand(-1, 128, -1),
+                                               deterministic=True), atol=1e-3)
     # --no-policy-relabel keeps the dataset's own actions
-    cfg2 = gentle.resolve(gentle.Config(data_dir=str(tiny_data), policy_relabel=False, **TINY))
-    out3 = gentle.relabel(data["ctx"], MeanModel(), agent.tae, agent.policy, cfg2)
+    cfg2 = gentle.resolve(gentle.make_config(data_dir=str(tiny_data), policy_relabel=False,
+                                             **TINY))
+    out3 = relabel(data, agent, cfg2)
     acts = data["ctx"].act
     for i, k in ((0, 0), (3, 100)):
         j = int(out3["src"][i, k])
@@ -100,19 +116,31 @@ def test_relabel_actions_come_from_current_policy(tiny_data):
 
 
 def test_context_batch_mix(tiny_data):
+    """Alg. 2, line 6: per task of the meta-batch, int(0.95 C) relabeled transitions of that
+    task's D_aug and the rest real transitions of its own dataset."""
     cfg, fam, data, agent = setup(tiny_data)
-    rel = gentle.relabel(data["ctx"], MeanModel(), agent.tae, agent.policy, cfg)
-    b = gentle.sample_context(data["ctx"], rel, torch.arange(10), cfg)
-    assert b["obs"].shape == (10, 32, 2)
+    rel = relabel(data, agent, cfg)
+    rows = torch.tensor([7, 2, 9, 0])                       # a meta-batch, not in order
+    b = gentle.sample_context(data["ctx"], rel, rows, cfg.schedule.context,
+                              cfg.relabeling.relabel_frac)
+    assert b["obs"].shape == (4, 32, 2)
     n_real = 32 - int(32 * 0.95)
-    np.testing.assert_allclose(b["rew"][:, n_real:], b["act"][:, n_real:].sum(-1), rtol=1e-6)
+    assert n_real == 2
+    label = b["act"][:, n_real:].sum(-1) + 10 * rows[:, None]  # task rows[k]'s model
+    torch.testing.assert_close(b["rew"][:, n_real:], label)
+    d = data["ctx"]
+    for k, t in enumerate(rows.tolist()):
+        own = torch.cat([d.obs[t], d.act[t], d.rew[t, :, None]], -1)[:d.n[t]]
+        for j in range(32):
+            x = torch.cat([b["obs"][k, j], b["act"][k, j], b["rew"][k, j, None]])
+            assert ((own == x).all(-1).any()) == (j < n_real), (k, j)  # real <=> in D_t
 
 
 class ZeroPriorProbe:
     """Records the z the protocols hand to the policy."""
 
     def __init__(self, latent=5):
-        self.cfg = type("C", (), {"latent": latent})()
+        self.latent = latent
         self.seen = []
 
     def infer_z(self, ctx):
@@ -173,9 +201,25 @@ def test_decoder_input_includes_z():
     assert out1.shape == (2, 4, 1 + 3) and not torch.allclose(out1, out2)
 
 
-def test_end_to_end_outputs_and_resume(tiny_data, tmp_path):
+def kill_at_step(monkeypatch, n, run):
+    """Run `run()` with the agent's update raising KeyboardInterrupt at gradient step n (a
+    killed process), then restore the update."""
+    update = gentle.Agent.update
+
+    def dying(self, *a):
+        if self.steps == n:
+            raise KeyboardInterrupt(f"simulated kill at step {n}")
+        return update(self, *a)
+
+    with monkeypatch.context() as m:
+        m.setattr(gentle.Agent, "update", dying)
+        run()
+
+
+@pytest.mark.slow
+def test_end_to_end_outputs_and_resume(tiny_data, tmp_path, monkeypatch):
     kw = dict(data_dir=str(tiny_data), out_dir=str(tmp_path / "a"), **TINY)
-    final = gentle.train(gentle.Config(**kw))
+    final = gentle.train(gentle.make_config(**kw))
     run = tmp_path / "a/point_robot/gentle/default/seed0"
     for f in ("config.json", "metrics.csv", "final.json", "ckpt.pt", "z_test.npz"):
         assert (run / f).exists(), f
@@ -187,7 +231,7 @@ def test_end_to_end_outputs_and_resume(tiny_data, tmp_path):
     assert final["data"]["train"] == final["data"]["context"]  # both the expert data here
     # a checkpoint of another configuration is refused, naming what differs
     with pytest.raises(ValueError, match=r"\(lr differ\)"):
-        gentle.train(gentle.Config(**{**kw, "lr": 1e-3}))
+        gentle.train(gentle.make_config(**{**kw, "lr": 1e-3}))
     rows = (run / "metrics.csv").read_text().strip().splitlines()
     assert len(rows) == 1 + 2  # header + evaluations at iterations 2 and 4
     z = np.load(run / "z_test.npz")
@@ -195,7 +239,7 @@ def test_end_to_end_outputs_and_resume(tiny_data, tmp_path):
     # a killed run resumed from its checkpoint ends with the same result
     kw_b = {**kw, "out_dir": str(tmp_path / "b")}
     with pytest.raises(KeyboardInterrupt):
-        gentle.train(gentle.Config(**kw_b), _interrupt_at=30)
+        kill_at_step(monkeypatch, 30, lambda: gentle.train(gentle.make_config(**kw_b)))
     assert torch.load(tmp_path / "b/point_robot/gentle/default/seed0/ckpt.pt",
                       weights_only=False)["iteration"] == 2
     # a checkpoint written before a config field existed resumes with that field's default
@@ -203,7 +247,7 @@ def test_end_to_end_outputs_and_resume(tiny_data, tmp_path):
     ck = torch.load(ck_path, weights_only=False)
     del ck["config"]["bf16"]
     torch.save(ck, ck_path)
-    final_b = gentle.train(gentle.Config(**kw_b))
+    final_b = gentle.train(gentle.make_config(**kw_b))
     assert final_b == final
     rows_b = (tmp_path / "b/point_robot/gentle/default/seed0/metrics.csv").read_text()
     strip_times = lambda lines: [r.rsplit(",", 2)[0] for r in lines]  # noqa: E731
@@ -217,35 +261,113 @@ def test_end_to_end_outputs_and_resume(tiny_data, tmp_path):
     (["--n-train-tasks", "3"], "allows 4-10"), (["--objective", "mse"], "--objective 'mse'"),
     (["--context-data", "random"], "--context-data 'random'"),
     (["--relabel-action", "max"], "--relabel-action 'max': choose one of sample, mean, official"),
+    (["--lr", "-1"], "--lr -1.0: must be positive"), (["--hidden", "-1"], "--hidden -1"),
+    (["--ensemble", "0"], "--ensemble 0: must be positive"),
+    (["--meta-batch", "-1"], "--meta-batch -1"), (["--seed", "-1"], "--seed -1: must be >= 0"),
+    (["--relabel-frac", "1.5"], "--relabel-frac 1.5: must be in [0, 1]"),
+    (["--device", "tpu"], "--device 'tpu'"), (["--lr", "abc"], "--lr: could not convert"),
+    (["--no-such-flag"], "Unrecognized options: --no-such-flag"),
+    (["--quick", "--iterations", "7"], "--quick sets iterations=30; drop --quick"),
+    (["--quick", "--relabel"], "--quick sets relabel=False"),
 ])
-def test_cli_errors(args, msg):
-    p = subprocess.run([sys.executable, str(ROOT / "gentle.py"), *args], capture_output=True,
-                       text=True, cwd=ROOT)
-    assert p.returncode == 2 and msg in p.stderr and "Traceback" not in p.stderr, p.stderr
+def test_cli_errors(args, msg, tmp_path, capsys):
+    """Every bad value ends at once (before any data is read or collected) in one line, exit 2."""
+    code, err = run_main(gentle.main, ["--data-dir", str(tmp_path / "d"), *args], capsys)
+    assert code == 2 and msg in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "d").exists()
 
 
-def test_bench_reports_a_rate(capsys):
-    rate = gentle.bench("point_robot", seconds=0.3)
-    out = capsys.readouterr().out
-    assert rate > 0 and f"point_robot: {rate:.1f} gradient steps/s (meta-batch 10 x 256" in out
+def test_cli_smoke_subprocess(tiny_data, tmp_path):
+    """The script as a user runs it: --help names every option with its default, grouped, and
+    shows what a family default resolves to; a corrupted dataset ends in one line, exit 2."""
+    p = subprocess.run([sys.executable, str(ROOT / "gentle.py"), "--help"], capture_output=True,
+                       text=True, cwd=ROOT, env={**os.environ, "COLUMNS": "200"})
+    assert p.returncode == 0
+    for name in bk.field_names(gentle.Config):
+        assert "--" + name.replace("_", "-") in p.stdout, name
+    for group in ("data options", "schedule options", "tae options", "relabeling options",
+                  "td3 options", "evaluation options"):
+        assert group in p.stdout
+    assert "discount (0: family default, 0.99; 0.9 for point_robot)" in p.stdout
+    bad = tmp_path / "data/point_robot"
+    bad.mkdir(parents=True)
+    for f in ("expert.npz", "expert.json"):
+        (bad / f).write_bytes((tiny_data / "point_robot" / f).read_bytes())
+    (bad / "expert.npz").write_bytes(b"not a zip")
+    p = subprocess.run([sys.executable, str(ROOT / "gentle.py"), "--data-dir",
+                        str(tmp_path / "data")], capture_output=True, text=True, cwd=ROOT)
+    assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr
+    assert len(p.stderr.strip().splitlines()) == 1 and "expert.npz: corrupted" in p.stderr
+
+
+def test_steps_per_second_counts_calls_over_the_clock(monkeypatch):
+    clock = iter(np.arange(0.0, 100.0, 0.5))               # every reading advances 0.5 s
+    monkeypatch.setattr(bk.time, "perf_counter", lambda: next(clock))
+    calls = []
+    # 5 warm-up calls, then t0 = 0; calls while now - t0 < 2: at 0.5, 1.0, 1.5; then 2.5 s
+    assert bk.steps_per_second(lambda: calls.append(1), 2.0) == pytest.approx(3 / 2.5)
+    assert len(calls) == 5 + 3
+
+
+def test_bench_times_real_gradient_steps_at_the_official_size(monkeypatch, capsys):
+    """--bench measures Algorithm 2's inner step (relabeled context, meta-batch 10 x 256)."""
+    seen = []
+    update = gentle.Agent.update
+
+    def counted(self, rl, ctx, rows):
+        seen.append((rl["obs"].shape, ctx["obs"].shape))
+        return update(self, rl, ctx, rows)
+
+    monkeypatch.setattr(gentle.Agent, "update", counted)
+    monkeypatch.setattr(bk, "steps_per_second", lambda step, seconds: [step() for _ in range(3)]
+                        and 42.0)
+    assert gentle.bench("point_robot", seconds=0.1) == 42.0
+    assert seen == [((10, 256, 2), (10, 256, 2))] * 3
+    assert "point_robot: 42.0 gradient steps/s (meta-batch 10 x 256, nets 3x64" in \
+        capsys.readouterr().out
 
 
 def test_bf16_step_keeps_float32_state(tiny_data):
     """--bf16: the forward passes run in bfloat16; weights and optimiser state stay float32
     and every network still learns."""
     cfg, fam, data, agent = setup(tiny_data, bf16=True)
-    rows = torch.arange(cfg.meta_batch)
-    before = {k: [p.clone() for p in m.parameters()] for k, m in
-              (("tae", agent.tae), ("policy", agent.policy), ("critics", agent.critics))}
+    rows = torch.arange(cfg.schedule.meta_batch)
+    nets = {"tae": agent.encoder, "policy": agent.backbone.policy,
+            "critics": agent.backbone.critics}
+    before = {k: [p.clone() for p in m.parameters()] for k, m in nets.items()}
     for _ in range(2):  # the actor steps every policy_freq = 2 steps
-        info = agent.update(data["train"].sample(rows, cfg.batch),
-                            data["ctx"].sample(rows, cfg.context), rows)
+        info = agent.update(data["train"].sample(rows, cfg.schedule.batch),
+                            data["ctx"].sample(rows, cfg.schedule.context), rows)
     assert all(np.isfinite(v) for v in info.values())
     for k, params in before.items():
-        now = list(getattr(agent, k).parameters())
+        now = list(nets[k].parameters())
         assert all(p.dtype == torch.float32 for p in now), k
         assert any(not torch.equal(a, b) for a, b in zip(params, now)), f"{k} did not change"
     with agent.autocast():  # and the matmuls really run in bfloat16
-        assert agent.critics(data["train"].sample(rows, 4)["obs"],
-                             data["train"].sample(rows, 4)["act"],
-                             torch.zeros(len(rows), 4, cfg.latent)).dtype == torch.bfloat16
+        assert agent.backbone.critics(data["train"].sample(rows, 4)["obs"],
+                                      data["train"].sample(rows, 4)["act"],
+                                      torch.zeros(len(rows), 4, cfg.nets.latent)
+                                      ).dtype == torch.bfloat16
+
+
+def test_data_hash_names_the_datasets_and_the_dynamics_cache(tiny_data, tmp_path):
+    """final.json's data hash and the dynamics cache's name are the sha1 of the normalised
+    transitions: another dataset (medium) or one changed reward gives another hash, so a
+    cached model never serves other data."""
+    data_dir = tmp_path / "data"
+    shutil.copytree(tiny_data, data_dir)
+    cfg, fam, data, _ = setup(data_dir, context_data="medium")
+    sha = lambda d: hashlib.sha1(d.packed.numpy().tobytes()).hexdigest()[:10]  # noqa: E731
+    assert bk.fingerprint(data["ctx"].packed) == sha(data["ctx"])
+    assert sha(data["ctx"]) != sha(data["train"])           # medium vs expert data
+    gentle.get_dynamics(cfg, fam, data["ctx"])
+    names = [p.name for p in (data_dir / "point_robot").glob("dynamics_*.pt")]
+    assert names and all(n.startswith(f"dynamics_medium_{sha(data['ctx'])}_seed0_tasks10_")
+                         for n in names)
+    ds = collect.load_dataset("point_robot", "medium", data_dir)
+    ds.arrays["rew"][0] += 1.0                               # one reward of task 0 changes
+    collect.save_dataset(data_dir, "point_robot", "medium", ds.arrays, ds.meta)
+    data2 = gentle.load_data(cfg, fam, torch.device("cpu"))
+    assert sha(data2["ctx"]) != sha(data["ctx"])
+    gentle.get_dynamics(cfg, fam, data2["ctx"])
+    assert len(list((data_dir / "point_robot").glob("dynamics_*.pt"))) == len(names) + 1

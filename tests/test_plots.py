@@ -2,7 +2,6 @@
 figures as files, the command grid, --collect and CLI errors."""
 
 import csv
-import dataclasses
 import json
 import shlex
 
@@ -10,9 +9,9 @@ import numpy as np
 import pytest
 
 import baselines
+import bookkeeping as bk
 import gentle
 import plots
-from collect import parse_config
 
 HEADLINE = ("given_context_train", "given_context_test", "one_shot_train", "one_shot_test")
 
@@ -20,9 +19,8 @@ HEADLINE = ("given_context_train", "given_context_test", "one_shot_train", "one_
 def resolved(env="point_robot", algo="gentle", **over) -> dict:
     """config.json as gentle.py / baselines.py write it (their own resolve, no training)."""
     if algo == "gentle":
-        return dataclasses.asdict(gentle.resolve(gentle.Config(env=env, **over)))
-    return dataclasses.asdict(baselines.resolve(baselines.BaselineConfig(env=env, algo=algo,
-                                                                         **over)))
+        return bk.flat(gentle.resolve(gentle.make_config(env=env, **over)))
+    return bk.flat(baselines.resolve(baselines.make_config(env=env, algo=algo, **over)))
 
 
 def write_run(root, cfg: dict, value: float | None, tag="t", z_tasks=0):
@@ -83,7 +81,20 @@ def made(tmp_path_factory):
     write_run(root, resolved(seed=0, relabel=False, policy_relabel=False), -7.0, tag="norel")
     write_run(root, resolved("ant_dir", seed=0), 300.0, tag="paper")
     write_run(root, resolved("ant_dir", seed=0, n_train_tasks=4), 200.0, tag="tasks4")
-    out = plots.make_all(plots.PlotConfig(root=str(root), tsne_per_task=6, tsne_perplexity=5))
+    drawn = {}  # figure name -> [(axes title, [(label, x, y) per line], n scatter sets)]
+    save = plots.save
+
+    def record(fig, path, written):
+        drawn[path.name] = [(ax.get_title(), [(ln.get_label(), ln.get_xdata(), ln.get_ydata())
+                                              for ln in ax.lines], len(ax.collections))
+                            for ax in fig.axes]
+        save(fig, path, written)
+
+    with pytest.MonkeyPatch.context() as m:
+        m.setattr(plots, "save", record)
+        out = plots.make_all(plots.PlotConfig(root=str(root), tsne_per_task=6,
+                                              tsne_perplexity=5))
+    out["drawn"] = drawn
     return root, out, {p.stem: p.read_text() for p in out["tables"]}
 
 
@@ -171,8 +182,27 @@ def test_figures_are_png_files(made):
             "ratio_ant_dir.png", "tasks_ant_dir.png"} <= names
     assert "tsne_ant_dir.png" not in names  # no z_test.npz there: not drawn, not invented
     for p in out["figures"]:
-        data = p.read_bytes()
-        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000
+        assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_figures_plot_the_tables_values(made):
+    """The curves are the counted seeds' mean (the table's cell at the last step); one panel
+    per protocol x split, one t-SNE panel per method with one point set per test task."""
+    _, out, t = made
+    curves = out["drawn"]["curves_point_robot.png"]
+    assert len(curves) == 4                                   # 2 protocols x train / test
+    title, lines, _ = curves[0]
+    assert title == "Point-Robot, given-context, train"
+    gentle_line = [ln for ln in lines if ln[0].startswith("GENTLE")]
+    assert len(gentle_line) == 1 and gentle_line[0][0] == "GENTLE (n=3)"
+    x, y = gentle_line[0][1], gentle_line[0][2]
+    assert list(x) == [100_000, 200_000]
+    np.testing.assert_allclose(y, [np.mean(GC) / 2, np.mean(GC)])   # metrics at 50 %, 100 %
+    assert row(t["table1"], "Point-Robot", "Train")[8].startswith(f"{np.mean(GC):.2f} ± ")
+    focal = [ln for ln in lines if ln[0].startswith("FOCAL")]
+    np.testing.assert_allclose(focal[0][2][-1], np.mean([10.0, 20.0]))
+    tsne = out["drawn"]["tsne_point_robot.png"]
+    assert len(tsne) == 4 and [p[2] for p in tsne] == [10, 0, 0, 10]  # FOCAL, CORRO, BOReL, GENTLE
 
 
 def test_tsne_uses_sklearn_and_separates_clusters():
@@ -199,7 +229,7 @@ def test_cell_keys_match_the_configs_gentle_and_baselines_write():
 
 @pytest.mark.parametrize("grid,n", [("table1", 6 * 4 * 2), ("table3", 6 * 4 * 2),
                                     ("table4", 2 * 3 * 2), ("ratio", 7 * 2), ("tasks", 7 * 2),
-                                    ("all", 116)])
+                                    pytest.param("all", 116, marks=pytest.mark.slow)])
 def test_commands_print_one_line_per_run_and_make_the_intended_cell(capsys, grid, n):
     assert plots.main(["--commands", grid, "--seeds", "2"]) == 0
     lines = capsys.readouterr().out.splitlines()
@@ -209,29 +239,38 @@ def test_commands_print_one_line_per_run_and_make_the_intended_cell(capsys, grid
             for v in plots.GRIDS[g][1](e) for s in (0, 1)}
     got = set()
     for line in lines:  # each command, parsed by the training script's own CLI, hits its cell
-        argv = shlex.split(line)
-        cls, check = (gentle.Config, gentle.resolve) if argv[1] == "gentle.py" else \
-            (baselines.BaselineConfig, baselines.resolve)
-        got.add((plots.run_cell_key(dataclasses.asdict(check(parse_config(cls, argv[2:])))),
-                 int(argv[argv.index("--seed") + 1])))
+        cfg, _ = parsed(line)
+        got.add((plots.run_cell_key(cfg), cfg["seed"]))
     assert got == want
 
 
+def parsed(line: str):
+    """A printed command, parsed by its training script's own CLI -> (flat config, argv)."""
+    argv = shlex.split(line)
+    cls, check = (gentle.Config, gentle.resolve) if argv[1] == "gentle.py" else \
+        (baselines.BaselineConfig, baselines.resolve)
+    return bk.flat(check(bk.cli(cls, argv[2:]))), argv
+
+
 def test_commands_options(capsys):
+    """--seeds, --envs and --run-args reach every command; BOReL's carry the schedule of the
+    reported runs; table3's commands name their variant's switches and a tag per variant."""
     plots.main(["--commands", "table1", "--seeds", "0-2,7", "--envs", "ant_dir",
-                "--run-args", "--device cuda"])
-    lines = capsys.readouterr().out.splitlines()
-    assert len(lines) == 4 * 4
-    assert "python baselines.py --algo focal --env ant_dir --seed 7 --tag paper --device cuda" \
-        in lines
-    assert "python baselines.py --algo borel --env ant_dir --seed 0 --encoder-pretrain 2000 " \
-        "--tag paper --device cuda" in lines  # the schedule of the reported BOReL runs
+                "--run-args", "--device cpu --threads 1"])
+    cfgs = [parsed(line)[0] for line in capsys.readouterr().out.splitlines()]
+    assert sorted((c["algo"] if "algo" in c else "gentle", c["seed"]) for c in cfgs) == sorted(
+        (a, s) for a in plots.METHODS for s in (0, 1, 2, 7))
+    assert all(c["env"] == "ant_dir" and c["threads"] == 1 for c in cfgs)
+    assert all(c["encoder_pretrain"] == (2000 if c.get("algo") == "borel" else 0)
+               for c in cfgs if "algo" in c)
     plots.main(["--commands", "table3", "--seeds", "1", "--envs", "point_robot"])
-    assert capsys.readouterr().out.splitlines() == [
-        "python gentle.py --env point_robot --seed 0 --objective contrastive --tag contrastive",
-        "python gentle.py --env point_robot --seed 0 --no-relabel --tag no_relabel",
-        "python gentle.py --env point_robot --seed 0 --no-policy-relabel --tag no_policy_relabel",
-        "python gentle.py --env point_robot --seed 0 --tag paper"]
+    runs = [parsed(line) for line in capsys.readouterr().out.splitlines()]
+    got = {name: plots.run_cell_key(c) for c, _ in runs
+           for name, v in plots.TABLE3_VARIANTS.items() if v.key("point_robot") ==
+           plots.run_cell_key(c)}
+    assert set(got) == set(plots.TABLE3_VARIANTS) and len(runs) == 4
+    tags = [argv[argv.index("--tag") + 1] for _, argv in runs]
+    assert len(set(tags)) == 4 and all(c["seed"] == 0 for c, _ in runs)
 
 
 @pytest.mark.parametrize("argv,words", [
@@ -275,3 +314,20 @@ def test_paper_numbers_agree_across_tables():
     for key, rows in plots.PAPER_TABLE1.items():
         assert list(rows) == [e for e in plots.FAMILIES if key[1] == "train" or
                               plots.has_test_split(e)]
+
+
+def test_baseline_runs_from_before_the_config_split_pool_with_new_ones(tmp_path):
+    """Baseline configs written before 2026-12-16 also carry GENTLE's own fields (at values the
+    baselines never used); they count with the new configs, which do not have them."""
+    old = {**resolved(algo="focal", seed=1), "relabel": False, "objective": "recon",
+           "recon_weight": 10.0, "policy_relabel": True, "relabel_action": "sample",
+           "ratio": "1:3", "relabel_size": 2560, "relabel_frac": 0.95, "ensemble": 7,
+           "dyn_lr": 1e-3, "dyn_batch": 256, "dyn_patience": 5, "dyn_max_epochs": 300}
+    write_run(tmp_path, resolved(algo="focal", seed=0), 1.0, tag="new")
+    write_run(tmp_path, old, 3.0, tag="old")
+    write_run(tmp_path, {**resolved(algo="focal", seed=2), "lr": 1e-3}, 5.0, tag="other")
+    runs = plots.load_runs(tmp_path)
+    plots.classify(runs, 200_000)
+    reasons = {r.path.parts[2]: r.reason for r in runs}
+    assert reasons["new"] is None and reasons["old"] is None
+    assert "lr=0.001" in reasons["other"]  # a shared setting that differs still splits them
