@@ -43,11 +43,13 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Annotated
 
 import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+import tyro
 from tqdm import tqdm
 
 import bookkeeping as bk
@@ -114,7 +116,9 @@ class CollectConfig:
     kinds: str = "expert,medium,mixed"  # datasets to write
     steps: int = 0                  # override the preset's env steps per task (0: preset)
     sac: str = ""                   # more SACConfig overrides, e.g. "hidden=128,lr=1e-3"
-    n_trajectories: int = 0         # episodes per task per dataset (0: official 100 or 50)
+    n_trajectories: Annotated[int, tyro.conf.arg(help=(
+        "episodes per task per dataset (0: family default, "
+        f"{envs.describe('n_trajectories')})"))] = 0
     checkpoint_every: int = 0       # env steps between resumable checkpoints (0: eval_every)
     threads: int = 0                # torch CPU threads (0: torch default)
     bench: bool = False             # print batched vs sequential SAC update rates and exit

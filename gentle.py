@@ -176,8 +176,9 @@ class Relabeling:
     relabel_action: str = "sample"
     """sample a ~ pi(.|s, z_i) (paper); mean tanh(mu(s, z_i)); official: the target policy's
     tanh(mu(s, z_j)), z_j of the task the state comes from (official code)"""
-    ratio: str = ""
-    """K1:K2, ego : other-task probing states per target task ("": 1:3; 1:1 for cheetah_dir)"""
+    ratio: Annotated[str, tyro.conf.arg(help="K1:K2, ego : other-task probing states per target "
+                                        "task (\"\": family default, " + envs.describe(
+                                            "n_aug_neg_tasks", lambda n: f"1:{n}") + ")")] = ""
     relabel_size: int = 2560
     """K1 + K2: probing pairs per target task per iteration"""
     relabel_frac: float = 0.95

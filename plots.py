@@ -87,7 +87,8 @@ def parse_args(argv=None) -> PlotConfig:
     p.add_argument("--tsne-seed", type=int, default=d.tsne_seed, help="seed of the run drawn")
     p.add_argument("--tsne-per-task", type=int, default=d.tsne_per_task,
                    help="z vectors per test task (paper: 400; fewer is faster)")
-    p.add_argument("--tsne-perplexity", type=float, default=d.tsne_perplexity)
+    p.add_argument("--tsne-perplexity", type=float, default=d.tsne_perplexity,
+                   help="t-SNE perplexity (scikit-learn's default; capped below the points)")
     p.add_argument("--commands", nargs="+", default=[], metavar="GRID",
                    help=f"print one command per run of these grids: {', '.join(GRIDS)}, all")
     p.add_argument("--seeds", default=d.seeds, help="N (seeds 0..N-1) or a list like 0-3,7")

@@ -368,3 +368,42 @@ def test_negative_gap_measures_how_far_negatives_fall_from_the_anchor(tiny_data)
     assert gap["std_at_sa"] == 0.0
     assert gap["mean_abs_gap"] == pytest.approx(d.rew[valid].abs().mean().item(), rel=0.05)
     assert baselines.negative_gap(Noise(), d, n=2000)["std_at_sa"] == pytest.approx(2.0, rel=0.05)
+
+
+def test_corro_anchor_positive_and_negatives(tiny_data, monkeypatch):
+    """Each anchor is a transition of one task's context batch, its positive another
+    transition of the same batch (j != i), its negatives built from the anchor itself."""
+    cfg, fam, data, agent = setup(tiny_data, "corro", corro_negatives="reward_randomize")
+    enc, rows, d = agent.encoder, torch.arange(10), data["ctx"]
+    idx = torch.stack([torch.randperm(int(n))[:cfg.schedule.context] for n in d.n])
+    ctx = d.gather(rows, idx)                                # distinct transitions per task
+    seen = {}
+    nce, negs = baselines.infonce, baselines.corro_negatives
+    monkeypatch.setattr(baselines, "infonce",
+                        lambda q, key, neg, t: seen.update(q=q, key=key) or nce(q, key, neg, t))
+    monkeypatch.setattr(baselines, "corro_negatives",
+                        lambda anchor, *a: seen.update(anchor=anchor) or negs(anchor, *a))
+    with torch.no_grad():
+        enc.objective(ctx, rows)
+        emb = enc.embed(gentle.context_of(ctx, False))                   # [T, C, m]
+    assert seen["q"].shape[0] == cfg.corro.corro_anchors
+    for n in range(cfg.corro.corro_anchors):
+        hit = (ctx["rew"] == seen["anchor"]["rew"][n]) & \
+            (ctx["obs"] == seen["anchor"]["obs"][n]).all(-1)
+        (t, i), = hit.nonzero().tolist()                                 # the anchor's place
+        torch.testing.assert_close(seen["q"][n], emb[t, i])
+        j = ((emb[t] - seen["key"][n]).abs().max(-1).values < 1e-6).nonzero().flatten().tolist()
+        assert j and i not in j                                          # same task, not itself
+
+
+def test_borel_task_embedding_is_the_last_posterior_mean(tiny_data):
+    cfg, fam, data, agent = setup(tiny_data, "borel", borel_gru=32)
+    rows = torch.arange(10)
+    ctx = data["ctx"].sample(rows, cfg.schedule.context)
+    c = gentle.context_of(ctx, False)
+    mu, logvar = agent.encoder.enc(c)                                    # [T, C+1, m]
+    z = agent.infer_z(c)
+    torch.testing.assert_close(z, mu[:, -1].detach())                    # the mean, no sample
+    torch.testing.assert_close(agent.infer_z(c), z)                     # deterministic
+    torch.testing.assert_close(agent.encoder.loss(ctx, rows)[1].detach(), z)
+    assert not torch.allclose(mu[:, -1], mu[:, -2])                      # after all C

@@ -248,3 +248,34 @@ def test_bench_rates_are_per_round_of_all_tasks(monkeypatch, capsys):
     assert batched == 0.5 and sequential == pytest.approx(0.5 / 3)
     out = capsys.readouterr().out
     assert "speed-up: 3.00x" in out and "(2 task-updates/s)" in out
+
+
+def _write_raw(tmp_path, arrays, meta_over=None):
+    """A point_robot expert dataset written without save_dataset's checks."""
+    npz, side = collect.dataset_paths(tmp_path, "point_robot", "expert")
+    npz.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(open(npz, "wb"), **arrays)
+    meta = {"format": collect.FORMAT_VERSION, "family": "point_robot", "kind": "expert",
+            "n_transitions": int(len(arrays.get("rew", []))), **(meta_over or {})}
+    side.write_text(json.dumps(meta))
+
+
+@pytest.mark.parametrize("change,msg", [
+    (lambda a, m: m.update(kind="medium"), "holds family 'point_robot' kind 'medium'"),
+    (lambda a, m: m.update(format=0), "format 0, this code reads 1"),
+    (lambda a, m: a.pop("episode"), r"missing arrays \['episode'\]"),
+    (lambda a, m: a.update(rew=a["rew"].astype(np.float64)), "'rew' has dtype float64"),
+    (lambda a, m: a.update({k: v[:0] for k, v in a.items()}) or m.update(n_transitions=0),
+     "the dataset is empty"),
+    (lambda a, m: a["act"].__setitem__((5, 1), 1.5), r"actions leave the policy box \[-1, 1\]"),
+    (lambda a, m: a["next_obs"].__setitem__((2, 0), np.inf), "'next_obs' has 1 non-finite"),
+    (lambda a, m: a["task"].__setitem__(0, -1), "task ids -1..1 are outside point_robot's 0-19"),
+])
+def test_loader_refuses_every_bad_field(tmp_path, change, msg):
+    arrays = {k: np.asarray(v, t) for (k, t), v in zip(collect.FIELDS.items(),
+                                                       (_fake()[k] for k in collect.FIELDS))}
+    meta = {}
+    change(arrays, meta)
+    _write_raw(tmp_path, arrays, meta)
+    with pytest.raises(collect.DatasetError, match=msg):
+        collect.load_dataset("point_robot", "expert", tmp_path)

@@ -371,3 +371,134 @@ def test_data_hash_names_the_datasets_and_the_dynamics_cache(tiny_data, tmp_path
     assert sha(data2["ctx"]) != sha(data["ctx"])
     gentle.get_dynamics(cfg, fam, data2["ctx"])
     assert len(list((data_dir / "point_robot").glob("dynamics_*.pt"))) == len(names) + 1
+
+
+# ---------------------------------------------------------------------------------------------
+# TD3+BC, the detached z, the contrastive objective, dynamics models, protocols, seeds
+# ---------------------------------------------------------------------------------------------
+def test_td3bc_target_and_losses_by_hand():
+    """y = 5 r + (1 - done) * gamma * min(Q1', Q2')(s', pi'(s')) with gamma 0.9 (point_robot);
+    critic loss = sum over the two critics of the mean squared error; actor loss =
+    -lambda * mean min(Q1, Q2)(s, pi(s)) + MSE(pi(s), a_data), lambda = 2.5 / mean|Q|."""
+    s = gentle.TD3BCSettings(discount=0.9, policy_noise=0.0)  # no smoothing noise: exact
+    b = {"obs": torch.tensor([[[1.0], [2.0]]]), "act": torch.tensor([[[0.5], [-0.5]]]),
+         "rew": torch.tensor([[1.0, -2.0]]), "next_obs": torch.tensor([[[3.0], [4.0]]]),
+         "done": torch.tensor([[0.0, 1.0]])}
+    z = torch.zeros(1, 2, 1)
+    pi_t = lambda o, z, deterministic: 0.1 * o                              # noqa: E731
+    q_t = lambda o, a, z: torch.stack([o[..., 0] + a[..., 0], 2 * o[..., 0]])  # noqa: E731
+    q = lambda o, a, z: torch.stack([o[..., 0] * 0 + 1.0, o[..., 0] * 0 + 3.0])  # noqa: E731
+    loss, _ = gentle.td3bc_critic_loss(b, z, pi_t, q, q_t, s)
+    y1 = 5 * 1.0 + 0.9 * min(3.0 + 0.3, 6.0)                 # s' = 3, a' = 0.3
+    y2 = 5 * -2.0                                            # terminal: no bootstrap
+    want = np.mean([(1 - y1) ** 2, (1 - y2) ** 2]) + np.mean([(3 - y1) ** 2, (3 - y2) ** 2])
+    assert loss.item() == pytest.approx(want, rel=1e-6)
+    pi = lambda o, z: torch.full_like(o, 0.25)                              # noqa: E731
+    q_a = lambda o, a, z: torch.stack([o[..., 0] + a[..., 0], -o[..., 0]])  # noqa: E731
+    q_min = np.array([-1.0, -2.0])                           # min(s + 0.25, -s)
+    lam = 2.5 / np.abs(q_min).mean()
+    want = -lam * q_min.mean() + np.mean([(0.25 - 0.5) ** 2, (0.25 + 0.5) ** 2])
+    assert gentle.td3bc_actor_loss(b, z, pi, q_a, s).item() == pytest.approx(want, rel=1e-6)
+
+
+def test_rl_gradient_never_reaches_the_encoder(tiny_data):
+    """With Eq. (4)'s weight at 0, an update changes the critics and the actor, not the TAE:
+    the z given to them is detached."""
+    cfg, fam, data, agent = setup(tiny_data, recon_weight=0.0)
+    rows = torch.arange(10)
+    enc = [p.clone() for p in agent.encoder.parameters()]
+    nets = [p.clone() for m in (agent.backbone.critics, agent.backbone.policy)
+            for p in m.parameters()]
+    agent.update(data["train"].sample(rows, 32), data["ctx"].sample(rows, 32), rows)
+    assert all(torch.equal(a, b) for a, b in zip(enc, agent.encoder.parameters()))
+    after = [p for m in (agent.backbone.critics, agent.backbone.policy) for p in m.parameters()]
+    assert sum(not torch.equal(a, b) for a, b in zip(nets, after)) >= len(nets) // 2
+
+
+def test_contrastive_objective_by_hand():
+    z = torch.tensor([[0.0, 0.0], [1.0, 0.0], [0.0, 2.0]])  # tasks 0, 0, 1
+    # same task: d^2(0, 1) = 1 (both orders); other task: d^2 = 4 and 5 (both orders each)
+    want = 1.0 + (2 / 4.1 + 2 / 5.1) / 4
+    assert gentle.contrastive_loss(z, torch.tensor([0, 0, 1])).item() == pytest.approx(want)
+
+
+def test_dynamics_models_learn_each_tasks_reward_and_stop_early():
+    """Two tasks with opposite rewards r = +-(a_0 + s_0) + noise: each task's ensemble learns its own
+    task (row i of `predict` is task i's model) and training stops by early stopping."""
+    fam = envs.get_family("point_robot")
+    ds = gentle.synthetic_data("point_robot", n_per_task=600)
+    a = ds.arrays
+    sign = np.where(a["task"] == 1, -1.0, 1.0).astype(np.float32)
+    noise = 0.1 * np.random.default_rng(1).normal(size=len(sign)).astype(np.float32)
+    a["rew"] = sign * (a["act"][:, 0] + a["obs"][:, 0]) + noise   # a noise floor: MSE 0.01
+    m = np.zeros(2, np.float32)
+    data = gentle.TaskData(ds, [0, 1], m, m + 1, torch.device("cpu"), True)
+    s = gentle.DynamicsSettings(ensemble=3, dyn_patience=3, dyn_max_epochs=300)
+    model = gentle.train_dynamics(data, s, 32, fam, torch.Generator().manual_seed(0))
+    assert model.epochs < 300 and max(model.holdout_mse) < 0.03
+    obs, act = torch.randn(1, 50, 2).expand(2, -1, -1), torch.rand(1, 50, 2).expand(2, -1, -1)
+    r, nxt = model.predict(obs, act)
+    truth = act[0, :, 0] + obs[0, :, 0]
+    assert nxt is None
+    torch.testing.assert_close(r[0], truth, atol=0.3, rtol=0)
+    torch.testing.assert_close(r[1], -truth, atol=0.3, rtol=0)
+
+
+class RecordingProbe:
+    """An agent for the protocols: z = 0.5, deterministic actions 0, stochastic ones random;
+    records every context it is asked to encode."""
+
+    latent = 5
+
+    def __init__(self):
+        self.contexts = []
+
+    def infer_z(self, ctx):
+        self.contexts.append(ctx.clone())
+        return torch.full((ctx.shape[0], 5), 0.5)
+
+    def act(self, obs, z, deterministic=True):
+        return torch.zeros(obs.shape[0], 2) if deterministic else torch.rand(obs.shape[0], 2)
+
+
+def test_given_context_grows_by_one_episode_of_offline_transitions(tiny_data):
+    cfg, fam, data, _ = setup(tiny_data)
+    probe, d = RecordingProbe(), data["eval_test"]
+    gentle.evaluate(probe, "point_robot", d.task_ids, "given_context", data["norm"], d, 0, "cpu",
+                    episodes=3)
+    assert [c.shape[1] for c in probe.contexts] == [20, 40, 60]   # L, 2L, 3L transitions
+    for k in (1, 2):                                             # the context accumulates
+        torch.testing.assert_close(probe.contexts[k][:, :20 * k], probe.contexts[k - 1])
+    own = gentle.context_of({k: d.split(d.packed)[k] for k in ("obs", "act", "rew")}, False)
+    for t in (0, 9):                                             # rows of the task's own data
+        rows = own[t, :d.n[t]]
+        assert all((rows == x).all(-1).any() for x in probe.contexts[-1][t])
+
+
+def test_one_shot_context_comes_only_from_its_online_pool(tiny_data):
+    cfg, fam, data, _ = setup(tiny_data)
+    probe, d = RecordingProbe(), data["eval_test"]
+    gentle.evaluate(probe, "point_robot", d.task_ids, "one_shot", data["norm"], d, 0, "cpu",
+                    episodes=3)
+    assert [c.shape[1] for c in probe.contexts] == [20, 40, 60]
+    acts = probe.contexts[-1][..., 2:4]                           # all 60 of every task
+    # the pool holds the z = 0 stochastic (random, non-zero) actions, never the episodes' zeros
+    assert (acts.abs().sum(-1) > 0).all()
+    assert len({tuple(x.tolist()) for x in probe.contexts[-1][0]}) <= 20  # resampled from 20
+
+
+def test_seed_changes_results_and_evaluation_leaves_the_training_stream(tiny_data):
+    def losses(seed):
+        cfg, fam, data, agent = setup(tiny_data, seed=seed)
+        bk.set_seed(seed)
+        agent = gentle.make_agent(cfg, fam, torch.device("cpu"))
+        rows = torch.arange(10)
+        return [agent.update(data["train"].sample(rows, 32), data["ctx"].sample(rows, 32),
+                             rows)["critic_loss"] for _ in range(3)], agent, cfg, data
+
+    a, agent, cfg, data = losses(0)
+    assert losses(0)[0] == a and losses(1)[0] != a
+    torch.manual_seed(123)
+    state = torch.get_rng_state()
+    gentle.evaluate_all(agent, cfg, data, seed=100)
+    assert torch.equal(torch.get_rng_state(), state)
