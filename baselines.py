@@ -353,7 +353,8 @@ def negative_gap(cvae: CVAE, data: gentle.TaskData, n: int = 500, k: int = 16) -
     """How far the generative negatives' rewards r~ fall from the anchor's own reward r, over
     n anchors per training task: mean |r~ - r| and the std of the k draws at one (s, a). A
     generator that has learned p(r | s, a) of a single task (expert data reveal the task
-    through (s, a)) gives negatives that are near-copies of the positive (docs/baselines.md, CORRO)."""
+    through (s, a)) gives negatives that are near-copies of the positive (docs/baselines.md,
+    CORRO)."""
     rows = torch.arange(len(data.task_ids), device=data.packed.device)
     b = data.gather(rows, data.index(rows, n))                              # [T, n, .]
     r_neg = cvae.sample(torch.cat([b["obs"], b["act"]], -1), k)[..., 0]    # [T, n, k]
@@ -546,8 +547,9 @@ def borel_elbo(enc: BeliefEncoder, dec: BeliefDecoder, b: dict, use_next_obs: bo
 
 class BOReL(BaselineEncoder):
     """The belief encoder and the decoders above, trained on the harness's context batches
-    (one module, so one Adam steps encoder and decoders). The policy's z is the mean mu_C of the posterior after the whole context
-    (spec §4 BOReL option (b)), at training and in both protocols alike. No reward relabelling.
+    (one module, so one Adam steps encoder and decoders). The policy's z is the mean mu_C of
+    the posterior after the whole context (spec §4 BOReL option (b)), at training and in both
+    protocols alike. No reward relabelling.
     The GRU is trained on `context`-long sequences (256) and evaluated on the protocols' 200-600
     (point_robot: 20-600): a length shift the other encoders, being averages, do not have."""
 

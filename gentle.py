@@ -1014,7 +1014,7 @@ def train(cfg: Shared, make=None, resolve_fn=None) -> dict:
     with torch.random.fork_rng(devices=[]):  # cached or not, the training stream is the same
         torch.manual_seed(r.seed)
         relabels = isinstance(cfg, Config) and cfg.relabeling.relabel
-        dyn = get_dynamics(cfg, fam, data["ctx"]) if relabels else None
+        dyn = get_dynamics(cfg, fam, data["ctx"]) if relabels else None  # Alg. 2, line 1
     agent = make(cfg, fam, device)
     out = bk.run_dir(r.out_dir, r.env, agent.algo, r.tag, r.seed)
     out.mkdir(parents=True, exist_ok=True)
@@ -1027,8 +1027,8 @@ def train(cfg: Shared, make=None, resolve_fn=None) -> dict:
                                     bk.flat(type(cfg)()))
         if differ:
             raise bk.UserError(f"{ckpt_path} was written with another configuration ("
-                             f"{', '.join(differ)} differ); use another --tag or --out-dir, or "
-                             f"delete {out}")
+                               f"{', '.join(differ)} differ); use another --tag or --out-dir, "
+                               f"or delete {out}")
         agent.load_state_dict(ck["agent"])
         state.update(it=ck["iteration"], train_s=ck["train_s"], eval_s=ck["eval_s"])
         torch.set_rng_state(ck["torch_rng"])

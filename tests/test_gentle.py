@@ -423,8 +423,8 @@ def test_contrastive_objective_by_hand():
 
 
 def test_dynamics_models_learn_each_tasks_reward_and_stop_early():
-    """Two tasks with opposite rewards r = +-(a_0 + s_0) + noise: each task's ensemble learns its own
-    task (row i of `predict` is task i's model) and training stops by early stopping."""
+    """Two tasks with opposite rewards r = +-(a_0 + s_0) + noise: each task's ensemble learns
+    its own task (row i of `predict` is task i's model) and training stops by early stopping."""
     fam = envs.get_family("point_robot")
     ds = gentle.synthetic_data("point_robot", n_per_task=600)
     a = ds.arrays
