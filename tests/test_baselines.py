@@ -150,8 +150,9 @@ def test_corro_cvae_fits_on_training_tasks_only_and_is_cached(tiny_data, tmp_pat
     assert any(k.startswith("cvae.") for k in agent2.state_dict()["encoder"])
 
 
-def test_cvae_fit_lowers_its_loss(tiny_data):
-    cfg, fam, data, agent = setup(tiny_data, "corro", cvae_epochs=10)
+@pytest.mark.slow
+def test_cvae_fit_lowers_its_loss(sac_data):
+    cfg, fam, data, agent = setup(sac_data, "corro", cvae_epochs=10)
     d = data["ctx"]
     torch.manual_seed(0)
     model = baselines.fit_cvae(d, False, cfg.corro, cfg.nets.lr)
@@ -293,9 +294,10 @@ def test_resume_equals_uninterrupted(tiny_data, tmp_path, extra, monkeypatch):
         tmp_path / "a/point_robot/corro/default/seed0/metrics.csv")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("algo", ["focal", "corro"])
-def test_encoder_pretrain_lowers_its_loss_then_freezes(tiny_data, algo):
-    cfg, fam, data, agent = setup(tiny_data, algo, encoder_pretrain=60)
+def test_encoder_pretrain_lowers_its_loss_then_freezes(sac_data, algo):
+    cfg, fam, data, agent = setup(sac_data, algo, encoder_pretrain=60)
     rows = torch.arange(10)
     torch.manual_seed(1)
     ctx = data["ctx"].sample(rows, cfg.schedule.context)

@@ -350,23 +350,34 @@ def test_error_messages():
         envs.TaskVecEnv("point_robot", [0, 99])
 
 
-def _cli(*args):
-    return subprocess.run([sys.executable, str(ROOT / "envs.py"), *args], capture_output=True,
-                          text=True, cwd=ROOT)
+def _cli(capsys, *args):
+    """envs.main in-process -> (exit code, stdout, stderr)."""
+    capsys.readouterr()
+    try:
+        code = envs.main(list(args))
+    except SystemExit as e:
+        code = e.code
+    out = capsys.readouterr()
+    return code, out.out, out.err
 
 
-def test_cli_errors_exit_2():
-    p = _cli("--env", "nope")
-    assert p.returncode == 2 and "unknown task family 'nope'" in p.stderr
-    assert "Traceback" not in p.stderr
-    p = _cli("--env", "cheetah_dir", "--task", "5")
-    assert p.returncode == 2 and "task id 5 is out of range" in p.stderr
+def test_cli_errors_exit_2(capsys):
+    code, _, err = _cli(capsys, "--env", "nope")
+    assert code == 2 and "unknown task family 'nope'" in err and "Traceback" not in err
+    code, _, err = _cli(capsys, "--env", "cheetah_dir", "--task", "5")
+    assert code == 2 and "task id 5 is out of range" in err
 
 
-def test_cli_json_hopper():
-    p = _cli("--env", "hopper_params", "--json")
-    assert p.returncode == 0, p.stderr
-    t = json.loads(p.stdout)
+def test_cli_smoke_subprocess():
+    p = subprocess.run([sys.executable, str(ROOT / "envs.py"), "--env", "point_robot"],
+                       capture_output=True, text=True, cwd=ROOT)
+    assert p.returncode == 0 and "obs_dim=2" in p.stdout and p.stdout.count("\n") == 21
+
+
+def test_cli_json_hopper(capsys):
+    code, out, err = _cli(capsys, "--env", "hopper_params", "--json")
+    assert code == 0, err
+    t = json.loads(out)
     assert (t["env"], t["obs_dim"], t["act_dim"], t["max_steps"]) == ("hopper_params", 11, 3, 200)
     assert [r["id"] for r in t["train"]] == list(range(10))
     assert [r["id"] for r in t["test"]] == list(range(10, 20))
@@ -376,9 +387,12 @@ def test_cli_json_hopper():
     assert t["train"][0]["params"] == envs.get_family("hopper_params").tasks[0]
 
 
-def test_cli_table():
-    p = _cli("--env", "point_robot")
-    assert p.returncode == 0 and "obs_dim=2" in p.stdout and p.stdout.count("\n") == 21
+def test_cli_table_rows_are_the_split(capsys):
+    code, out, _ = _cli(capsys, "--env", "point_robot", "--task", "12")
+    rows = out.splitlines()[1:]
+    assert code == 0 and len(rows) == 1 and rows[0].split()[:2] == ["12", "test"]
+    goal = envs.get_family("point_robot").tasks[12]["goal"]
+    assert f"goal=[{goal[0]:.3f}, {goal[1]:.3f}]" in rows[0]
 
 
 @pytest.mark.parametrize("family", ["point_robot", "hopper_params"])
