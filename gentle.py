@@ -415,6 +415,7 @@ class Encoder(nn.Module):
                                                    batch (dict of [T, C, .], tasks `rows`) and
                                                    the z [T, m] the RL step uses (detached there)
       relabels                                     trains on Algorithm 1's probing data
+      use_next_obs                                 context transitions carry s' (next state)
       prepare(data, opt)                           optional step before Algorithm 2 (e.g. a
                                                    pretraining phase), given the encoder's Adam
       state_key                                    the encoder's name in ckpt.pt
