@@ -27,8 +27,8 @@ Rules (the same for every table and figure):
     (200000, official 500 x 400) and final.json at that many gradient steps. Everything else is
     listed under "Not counted" with its reason, never averaged in.
   * Within one family and algorithm, the counted runs must agree on every other setting that
-    changes results (all config fields except seed, tag, device, threads, out_dir, bench,
-    quick, eval_every and the budget split): the setting shared by most runs is kept (a tie:
+    changes results (all config fields except seed, tag, device, threads, out_dir, data_dir,
+    bench, quick, eval_every and the budget split): the setting shared by most runs is kept (a tie:
     the one with the opt-in switches off, OPT_IN_DEFAULTS), runs that differ are not counted
     and the differing fields are named. One run per configuration and
     seed (a second, e.g. under another tag, is a duplicate).
@@ -273,8 +273,9 @@ KEY_FIELDS = ("env", "algo", "objective", "relabel", "policy_relabel", "ratio", 
 GENTLE_ONLY = ("objective", "recon_weight", "relabel", "policy_relabel", "relabel_action",
                "ratio", "relabel_size", "relabel_frac", "ensemble", "dyn_lr", "dyn_batch",
                "dyn_patience", "dyn_max_epochs")
-RUN_FIELDS = ("seed", "tag", "device", "out_dir", "threads", "bench", "quick", "eval_every",
-              "iterations", "steps_per_iter")
+# (data_dir is where the datasets lie, not which: final.json's `data` hash names those.)
+RUN_FIELDS = ("seed", "tag", "device", "out_dir", "data_dir", "threads", "bench", "quick",
+              "eval_every", "iterations", "steps_per_iter")
 
 
 def run_cell_key(cfg: dict) -> tuple:
