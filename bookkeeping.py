@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import tyro
 
 
 # ---------------------------------------------------------------------------------------------
@@ -142,8 +143,6 @@ def cli(cls, argv=None, description: str = "", checks=None, presets=None):
     ValueError. `presets` {flag: {field: value}}: a preset flag given together with a flag of a
     field it sets is refused (even at that field's default). Any mistake ends in one line on
     stderr and exit code 2, before any work."""
-    import tyro  # imported here: only the command line needs it
-
     argv = sys.argv[1:] if argv is None else list(argv)
     flags = {a.split("=")[0] for a in argv}
     for preset, values in (presets or {}).items():
