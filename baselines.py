@@ -38,7 +38,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated
 
-import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
@@ -145,11 +144,11 @@ def resolve(cfg: BaselineConfig) -> BaselineConfig:
     if algo == "corro" and c.corro.corro_negatives == "reward_randomize" and d.use_next_obs:
         raise ValueError(f"--corro-negatives reward_randomize: {c.run.env} tasks differ in "
                          f"dynamics, not in reward, and these negatives keep s'; use generative")
-    gentle._check(c, positive=("focal_weight", "corro_anchors", "corro_negs",
-                               "corro_temperature", "corro_reward_std", "cvae_epochs",
-                               "cvae_batch", "borel_gru", "borel_decoder_hidden"),
-                  nonneg=("cvae_beta", "borel_kl_weight", "borel_elbo_terms",
-                          "encoder_pretrain"))
+    bk.check_ranges(c, positive=("focal_weight", "corro_anchors", "corro_negs",
+                                 "corro_temperature", "corro_reward_std", "cvae_epochs",
+                                 "cvae_batch", "borel_gru", "borel_decoder_hidden"),
+                    nonneg=("cvae_beta", "borel_kl_weight", "borel_elbo_terms",
+                            "encoder_pretrain"))
     if c.schedule.context < 2:
         raise ValueError(f"--context {c.schedule.context}: the baselines need at least 2 "
                          f"transitions (FOCAL: two halves; CORRO: anchor and positive)")

@@ -104,6 +104,18 @@ def replace(cfg, **values):
     return dataclasses.replace(cfg, **groups)
 
 
+def check_ranges(cfg, positive=(), nonneg=(), unit=()):
+    """Raise ValueError naming the first flat field of `cfg` outside its range: > 0, >= 0 or
+    in [0, 1]."""
+    values = flat(cfg)
+    for keys, ok, what in ((positive, lambda v: v > 0, "must be positive"),
+                           (nonneg, lambda v: v >= 0, "must be >= 0"),
+                           (unit, lambda v: 0.0 <= v <= 1.0, "must be in [0, 1]")):
+        for k in keys:
+            if not ok(values[k]):
+                raise ValueError(f"--{k.replace('_', '-')} {values[k]}: {what}")
+
+
 class UserError(ValueError):
     """A mistake of the user's found at run time (e.g. a checkpoint of another configuration):
     the command line reports it in one line, exit code 2."""

@@ -229,21 +229,8 @@ def parse_ratio(text: str) -> tuple[int, int]:
                          f"e.g. 1:3")
     k1, k2 = int(parts[0]), int(parts[1])
     if k1 + k2 == 0:
-        raise ValueError(f"--ratio {text!r} : K1 and K2 cannot both be 0")
+        raise ValueError(f"--ratio {text!r}: K1 and K2 cannot both be 0")
     return k1, k2
-
-
-def _check(cfg, positive=(), nonneg=(), unit=()):
-    values = bk.flat(cfg)
-    for k in positive:
-        if not values[k] > 0:
-            raise ValueError(f"--{k.replace('_', '-')} {values[k]}: must be positive")
-    for k in nonneg:
-        if not values[k] >= 0:
-            raise ValueError(f"--{k.replace('_', '-')} {values[k]}: must be >= 0")
-    for k in unit:
-        if not 0.0 <= values[k] <= 1.0:
-            raise ValueError(f"--{k.replace('_', '-')} {values[k]}: must be in [0, 1]")
 
 
 def resolve_shared(cfg: Shared, quick: dict) -> Shared:
@@ -265,10 +252,11 @@ def resolve_shared(cfg: Shared, quick: dict) -> Shared:
                      hidden=cfg.nets.hidden or d.net_size, latent=cfg.nets.latent or d.latent_dim,
                      discount=cfg.td3.discount or d.discount,
                      n_train_tasks=cfg.data.n_train_tasks or n_train)
-    _check(cfg, positive=("iterations", "steps_per_iter", "eval_every", "batch", "context",
-                          "meta_batch", "hidden", "latent", "lr", "policy_freq", "tau"),
-           nonneg=("seed", "threads", "reward_scale", "policy_noise", "noise_clip", "bc_alpha"),
-           unit=("discount", "tau"))
+    bk.check_ranges(cfg, positive=("iterations", "steps_per_iter", "eval_every", "batch",
+                                   "context", "meta_batch", "hidden", "latent", "lr",
+                                   "policy_freq", "tau"),
+                    nonneg=("seed", "threads", "reward_scale", "policy_noise", "noise_clip",
+                            "bc_alpha"), unit=("discount", "tau"))
     if not (min(4, n_train) <= cfg.data.n_train_tasks <= n_train):
         raise ValueError(f"--n-train-tasks {cfg.data.n_train_tasks}: {fam.name} allows "
                          f"{min(4, n_train)}-{n_train}")
@@ -294,8 +282,9 @@ def resolve(cfg: Config) -> Config:
     if cfg.relabeling.relabel_action not in RELABEL_ACTIONS:
         raise ValueError(f"--relabel-action {cfg.relabeling.relabel_action!r}: choose one of "
                          f"{', '.join(RELABEL_ACTIONS)}")
-    _check(cfg, positive=("relabel_size", "ensemble", "dyn_lr", "dyn_batch", "dyn_patience",
-                          "dyn_max_epochs"), nonneg=("recon_weight",), unit=("relabel_frac",))
+    bk.check_ranges(cfg, positive=("relabel_size", "ensemble", "dyn_lr", "dyn_batch",
+                                   "dyn_patience", "dyn_max_epochs"),
+                    nonneg=("recon_weight",), unit=("relabel_frac",))
     return cfg
 
 
@@ -525,7 +514,7 @@ class TD3BC:
 
     def __init__(self, obs_dim, act_dim, nets: Networks, settings: TD3BCSettings, device):
         o, a, m, h = obs_dim, act_dim, nets.latent, nets.hidden
-        self.settings, self.latent = settings, m
+        self.settings = settings
         self.policy = Policy(o, a, m, h).to(device)
         self.policy_t = Policy(o, a, m, h).to(device).requires_grad_(False)
         self.policy_t.load_state_dict(self.policy.state_dict())

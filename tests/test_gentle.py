@@ -256,7 +256,8 @@ def test_end_to_end_outputs_and_resume(tiny_data, tmp_path, monkeypatch):
 
 @pytest.mark.parametrize("args,msg", [
     (["--ratio", "1:-3"], "--ratio '1:-3'"), (["--ratio", "a:b"], "--ratio 'a:b'"),
-    (["--ratio", "0:0"], "cannot both be 0"), (["--ratio", "1"], "--ratio '1'"),
+    (["--ratio", "0:0"], "--ratio '0:0': K1 and K2 cannot both be 0"),
+    (["--ratio", "1"], "--ratio '1'"),
     (["--env", "cheetah"], "unknown task family 'cheetah'"),
     (["--n-train-tasks", "3"], "allows 4-10"), (["--objective", "mse"], "--objective 'mse'"),
     (["--context-data", "random"], "--context-data 'random'"),
