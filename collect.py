@@ -137,11 +137,13 @@ class BatchedLinear(nn.Module):
         for w in self.weight.data:  # pytorch_sac: orthogonal weights, zero bias
             nn.init.orthogonal_(w.T)
 
-    def forward(self, x):
-        if self.weight.shape[-1] == 1:  # a critic head: bmm with one output column is slow on
-            # CPU (a skinny GEMM and outer-product backward); a multiply-and-sum is much faster
-            return (x * self.weight.transpose(1, 2)).sum(-1, keepdim=True) + self.bias
-        return torch.baddbmm(self.bias, x, self.weight)
+    def forward(self, x, rows=None):
+        """rows [n'] (optional): the layers to apply, one per leading entry of x [n', B, d_in]."""
+        w, b = (self.weight, self.bias) if rows is None else (self.weight[rows], self.bias[rows])
+        if w.shape[-1] == 1:  # a critic head: bmm with one output column is slow on CPU (a
+            # skinny GEMM and outer-product backward); a multiply-and-sum is much faster
+            return (x * w.transpose(1, 2)).sum(-1, keepdim=True) + b
+        return torch.baddbmm(b, x, w)
 
 
 class BatchedMLP(nn.Module):
@@ -156,8 +158,11 @@ class BatchedMLP(nn.Module):
         mods.append(BatchedLinear(n, dims[-1], d_out))
         self.net = nn.Sequential(*mods)
 
-    def forward(self, x):
-        return self.net(x)
+    def forward(self, x, rows=None):
+        """rows [n'] (optional): which of the n MLPs each leading entry of x goes through."""
+        for m in self.net:
+            x = m(x, rows) if isinstance(m, BatchedLinear) else m(x)
+        return x
 
 
 class Actor(nn.Module):

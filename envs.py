@@ -361,6 +361,8 @@ class FamilyDefaults:
     meta_batch: int = 10            # tasks per gradient step (--meta-batch)
     n_aug_neg_tasks: int = 3        # other-task share of the probing data: K1:K2 = 1:n (--ratio)
     online_context: int = 200       # one-shot protocol: online transitions per task
+    pool_init: int = 2000           # --real-context pool: transitions per task at first
+    pool_refill_tasks: int = 5      # --real-context pool: tasks refilled per iteration
     corro_hidden: int = 64          # CORRO transition encoder width (--corro-hidden)
     cvae_hidden: int = 64           # CORRO's CVAE width (--cvae-hidden)
     cvae_latent: int = 5            # CORRO's CVAE latent size (--cvae-latent)
@@ -409,12 +411,14 @@ _DYNAMICS = dict(latent_dim=10, use_next_obs=True, corro_hidden=128, cvae_hidden
 
 FAMILIES: dict[str, Family] = {f.name: f for f in [
     Family("point_robot", "gentle/PointRobot-v0", PointRobotEnv, point_robot_tasks, 2, 2, 20,
-           defaults=_D(n_trajectories=100, net_size=64, discount=0.9, online_context=20)),
+           defaults=_D(n_trajectories=100, net_size=64, discount=0.9, online_context=20,
+                       pool_init=200)),
     Family("ant_dir", "gentle/AntDir-v0", AntDirEnv, ant_dir_tasks, 27, 8, 200,
            defaults=_D(cvae_hidden=128, cvae_latent=64)),
     Family("cheetah_vel", "gentle/CheetahVel-v0", CheetahVelEnv, cheetah_vel_tasks, 20, 6, 200),
     Family("cheetah_dir", "gentle/CheetahDir-v0", CheetahDirEnv, cheetah_dir_tasks, 20, 6, 200,
-           n_tasks=2, defaults=_D(n_trajectories=100, meta_batch=4, n_aug_neg_tasks=1)),
+           n_tasks=2, defaults=_D(n_trajectories=100, meta_batch=4, n_aug_neg_tasks=1,
+                                   pool_refill_tasks=2)),
     Family("hopper_params", "gentle/HopperParams-v0", HopperParamsEnv,
            lambda: rand_params_tasks(nbody=5, nv=6, ngeom=5), 11, 3, 200,
            defaults=_D(**_DYNAMICS)),

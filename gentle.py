@@ -93,6 +93,16 @@ class Data:
     """the encoder's data: expert, medium or mixed (Table 4); the policy's is always expert"""
     timeout_terminal: bool = True
     """the last transition of every episode is terminal (official loader)"""
+    real_context: str = "dataset"
+    """where a context batch's real transitions come from: dataset (the task's whole D_i) or
+    pool (official: a small per-task encoder pool, partly refilled every iteration)"""
+    pool_init: Annotated[int, family_default("pool: transitions per task at first",
+                                             "pool_init")] = 0
+    pool_refill_tasks: Annotated[int, family_default(
+        "pool: random tasks (with replacement) cleared and refilled per iteration",
+        "pool_refill_tasks")] = 0
+    pool_refill: int = 400
+    """pool: transitions a refilled task gets (official num_steps_prior)"""
 
 
 @dataclass
@@ -164,6 +174,8 @@ class TAESettings:
 
 
 RELABEL_ACTIONS = ("sample", "mean", "official")
+PROBING = ("exact", "official")
+REAL_CONTEXT = ("dataset", "pool")
 
 
 @dataclass
@@ -179,8 +191,12 @@ class Relabeling:
     ratio: Annotated[str, tyro.conf.arg(help="K1:K2, ego : other-task probing states per target "
                                         "task (\"\": family default, " + envs.describe(
                                             "n_aug_neg_tasks", lambda n: f"1:{n}") + ")")] = ""
+    probing: str = "exact"
+    """exact: K1 + K2 = relabel_size pairs per target task; official: each task's relabel_size
+    pairs are labelled by its own model and by those of K2/K1 random other tasks"""
     relabel_size: int = 2560
-    """K1 + K2: probing pairs per target task per iteration"""
+    """exact: K1 + K2, probing pairs per target task per iteration; official: pairs per
+    source task (official 10 x 256)"""
     relabel_frac: float = 0.95
     """share of relabeled transitions in a context batch (official 243 of 256)"""
 
@@ -251,10 +267,13 @@ def resolve_shared(cfg: Shared, quick: dict) -> Shared:
     cfg = bk.replace(cfg, meta_batch=cfg.schedule.meta_batch or d.meta_batch,
                      hidden=cfg.nets.hidden or d.net_size, latent=cfg.nets.latent or d.latent_dim,
                      discount=cfg.td3.discount or d.discount,
-                     n_train_tasks=cfg.data.n_train_tasks or n_train)
+                     n_train_tasks=cfg.data.n_train_tasks or n_train,
+                     pool_init=cfg.data.pool_init or d.pool_init,
+                     pool_refill_tasks=cfg.data.pool_refill_tasks or d.pool_refill_tasks)
     bk.check_ranges(cfg, positive=("iterations", "steps_per_iter", "eval_every", "batch",
                                    "context", "meta_batch", "hidden", "latent", "lr",
-                                   "policy_freq", "tau"),
+                                   "policy_freq", "tau", "pool_init", "pool_refill_tasks",
+                                   "pool_refill"),
                     nonneg=("seed", "threads", "reward_scale", "policy_noise", "noise_clip",
                             "bc_alpha"), unit=("discount", "tau"))
     if not (min(4, n_train) <= cfg.data.n_train_tasks <= n_train):
@@ -263,6 +282,9 @@ def resolve_shared(cfg: Shared, quick: dict) -> Shared:
     if cfg.data.context_data not in collect.DATA_KINDS:
         raise ValueError(f"--context-data {cfg.data.context_data!r}: choose one of "
                          f"{', '.join(collect.DATA_KINDS)}")
+    if cfg.data.real_context not in REAL_CONTEXT:
+        raise ValueError(f"--real-context {cfg.data.real_context!r}: choose one of "
+                         f"{', '.join(REAL_CONTEXT)}")
     dev = cfg.run.device
     if not (dev == "cpu" or dev.startswith("cuda")):
         raise ValueError(f"--device {dev!r}: use cpu or cuda")
@@ -276,7 +298,15 @@ def resolve(cfg: Config) -> Config:
     cfg = resolve_shared(cfg, QUICK)
     fam = envs.get_family(cfg.run.env)
     cfg = bk.replace(cfg, ratio=cfg.relabeling.ratio or f"1:{fam.defaults.n_aug_neg_tasks}")
-    parse_ratio(cfg.relabeling.ratio)
+    k1, k2 = parse_ratio(cfg.relabeling.ratio)
+    if cfg.relabeling.probing not in PROBING:
+        raise ValueError(f"--probing {cfg.relabeling.probing!r}: choose one of "
+                         f"{', '.join(PROBING)}")
+    others = cfg.data.n_train_tasks - 1
+    if cfg.relabeling.probing == "official" and (k1 == 0 or k2 % k1 or k2 // k1 > others):
+        raise ValueError(f"--probing official --ratio {cfg.relabeling.ratio}: the other-task "
+                         f"models per probing pair, K2/K1, must be a whole number from 0 to "
+                         f"{others} (the other training tasks)")
     if cfg.tae.objective not in ("recon", "contrastive"):
         raise ValueError(f"--objective {cfg.tae.objective!r}: choose recon or contrastive")
     if cfg.relabeling.relabel_action not in RELABEL_ACTIONS:
@@ -335,6 +365,35 @@ class TaskData:
 
     def sample(self, rows: torch.Tensor, size: int) -> dict:
         return self.gather(rows, self.index(rows, size))
+
+
+class ContextPool:
+    """`--real-context pool` (official enc_replay_buffer): the real transitions of a context
+    batch come from a small random subset of each task's dataset, `init` rows per task at
+    first; every iteration `refill_tasks` random tasks (with replacement) are cleared and
+    refilled with `refill` fresh rows. Holds row indices into `data` [T, cap]."""
+
+    def __init__(self, data: TaskData, init: int, refill: int, refill_tasks: int):
+        self.data, self.refill_n, self.refill_tasks = data, refill, refill_tasks
+        T, dev = len(data.task_ids), data.n.device
+        self.idx = torch.zeros(T, max(init, refill), dtype=torch.long, device=dev)
+        self.idx[:, :init] = data.index(torch.arange(T, device=dev), init)
+        self.size = torch.full((T,), init, device=dev)
+
+    def refill(self):
+        tasks = torch.randint(len(self.size), (self.refill_tasks,), device=self.size.device)
+        self.idx[tasks, :self.refill_n] = self.data.index(tasks, self.refill_n)
+        self.size[tasks] = self.refill_n
+
+    def sample(self, rows: torch.Tensor, size: int) -> dict:
+        j = (torch.rand(len(rows), size, device=rows.device) * self.size[rows, None]).long()
+        return self.data.gather(rows, self.idx[rows[:, None], j])
+
+    def state_dict(self) -> dict:
+        return {"idx": self.idx, "size": self.size}
+
+    def load_state_dict(self, state: dict):
+        self.idx, self.size = state["idx"].to(self.idx.device), state["size"].to(self.idx.device)
 
 
 def context_of(b: dict, use_next_obs: bool) -> torch.Tensor:
@@ -647,11 +706,17 @@ class Dynamics(nn.Module):
         return self.net(x)
 
     @torch.no_grad()
-    def predict(self, obs, act):
-        """obs [T, B, o], act [T, B, a] -> mean over members: r [T, B], s' [T, B, o] or None."""
-        T, B = obs.shape[:2]
-        x = torch.cat([obs, act], -1).repeat_interleave(self.E, 0)    # [T*E, B, o+a]
-        out = self.members(x).view(T, self.E, B, -1).mean(1)           # [T, B, out]
+    def predict(self, obs, act, models=None):
+        """obs [R, B, o], act [R, B, a] -> mean over members: r [R, B], s' [R, B, o] or None.
+        Row k is labelled by task models[k]'s ensemble (default: R = T, row i by task i's)."""
+        R, B = obs.shape[:2]
+        x = torch.cat([obs, act], -1).repeat_interleave(self.E, 0)    # [R*E, B, o+a]
+        if models is None:
+            out = self.members(x)
+        else:
+            members = models[:, None] * self.E + torch.arange(self.E, device=models.device)
+            out = self.net(x, members.reshape(-1))
+        out = out.view(R, self.E, B, -1).mean(1)                       # [R, B, out]
         nxt = obs + out[..., 1:] if self.use_next_obs else None
         return out[..., 0], nxt
 
@@ -738,6 +803,8 @@ def relabel(data: TaskData, dyn: Dynamics, encoder: Encoder, backbone: TD3BC,
     and K2 from the other training tasks' datasets, actions from the up-to-date meta-policy,
     labels (r, s') from task i's model M_i. z_i is the representation of a real context of
     task i. Returns D_aug, a context buffer {obs, act, rew, next_obs} [T, K1+K2, .]."""
+    if s.probing == "official":
+        return relabel_official(data, dyn, encoder, backbone, s)
     T, dev = len(data.task_ids), data.obs.device
     n1, n2 = ratio_counts(s.ratio, s.relabel_size)
     rows = torch.arange(T, device=dev)                                   # Alg. 1, line 2: i
@@ -761,6 +828,41 @@ def relabel(data: TaskData, dyn: Dynamics, encoder: Encoder, backbone: TD3BC,
             else probe["next_obs"], "src": src, "n_ego": n1, "n_other": n2}
 
 
+@torch.no_grad()
+def relabel_official(data: TaskData, dyn: Dynamics, encoder: Encoder, backbone: TD3BC,
+                     s: Relabeling) -> dict:
+    """`--probing official` (official make_relabel): every source task j draws relabel_size
+    states from D_j with actions conditioned on z_j, and each pair is labelled by M_j and by
+    the models of n = K2/K1 distinct random other tasks, going to those tasks' D_aug. A target
+    task thus gets relabel_size ego pairs and a random number of other-task ones (n x
+    relabel_size in expectation). Returns D_aug flat, grouped by target task: fields [P, .],
+    rows start[i] : start[i] + count[i] belong to task i."""
+    T, K, dev = len(data.task_ids), s.relabel_size, data.obs.device
+    k1, k2 = parse_ratio(s.ratio)
+    rows = torch.arange(T, device=dev)
+    probe = data.sample(rows, K)                                         # [T, K, .]: s ~ D_j
+    obs, act = probe["obs"], probe["act"]
+    if s.policy_relabel:
+        z = encoder.infer(context_of(data.sample(rows, K), encoder.use_next_obs))  # z_j [T, m]
+        z = z[:, None].expand(-1, K, -1)
+        act = backbone.policy_t(obs, z, deterministic=True) if s.relabel_action == "official" \
+            else backbone.policy(obs, z, deterministic=s.relabel_action == "mean")
+    # the models labelling source j's pairs: its own, then k2 / k1 distinct other tasks
+    others = torch.rand(T, T - 1, device=dev).argsort(1)[:, :k2 // k1] + 1
+    models = torch.cat([rows[:, None], (rows[:, None] + others) % T], 1)   # [T, 1 + n]
+    n = models.shape[1]
+    rep = {k: v.repeat_interleave(n, 0) for k, v in (("obs", obs), ("act", act),
+                                                      ("next_obs", probe["next_obs"]))}
+    rew, nxt = dyn.predict(rep["obs"], rep["act"], models.reshape(-1))   # [T*n, K]
+    out = {**rep, "rew": rew, "next_obs": nxt if nxt is not None else rep["next_obs"],
+           "src": rows.repeat_interleave(n)[:, None].expand(-1, K)}
+    target = models.reshape(-1, 1).expand(-1, K).reshape(-1)             # [T*n*K]
+    order = torch.argsort(target, stable=True)
+    out = {k: v.reshape(T * n * K, *v.shape[2:])[order] for k, v in out.items()}
+    count = torch.bincount(target, minlength=T)
+    return {**out, "count": count, "start": torch.cumsum(count, 0) - count}
+
+
 # ---------------------------------------------------------------------------------------------
 # Meta-training (Algorithm 2)
 # ---------------------------------------------------------------------------------------------
@@ -776,22 +878,29 @@ def meta_batch_rows(meta_batch: int, T: int, device) -> torch.Tensor:
 def sample_context(data: TaskData, relabeled: dict | None, rows, size: int,
                    frac: float) -> dict:
     """Alg. 2, line 6: a context batch B_i^c per task of `rows` from D_aug_i and D_i, a share
-    `frac` of its `size` transitions relabeled (official: 243 of 256), the rest real."""
+    `frac` of its `size` transitions relabeled (official: 243 of 256), the rest real. `data`:
+    the real transitions (a TaskData or, `--real-context pool`, a ContextPool)."""
     n_rel = int(size * frac) if relabeled is not None else 0
     real = data.sample(rows, size - n_rel)
     if not n_rel:
         return real
-    idx = torch.randint(relabeled["obs"].shape[1], (len(rows), n_rel), device=rows.device)
-    r = rows[:, None]
-    rel = {k: relabeled[k][r, idx] for k in ("obs", "act", "rew", "next_obs")}
+    keys = ("obs", "act", "rew", "next_obs")
+    if "count" in relabeled:  # --probing official: D_aug_i holds a varying number of pairs
+        u = torch.rand(len(rows), n_rel, device=rows.device)
+        idx = relabeled["start"][rows, None] + (u * relabeled["count"][rows, None]).long()
+        rel = {k: relabeled[k][idx] for k in keys}
+    else:
+        idx = torch.randint(relabeled["obs"].shape[1], (len(rows), n_rel), device=rows.device)
+        rel = {k: relabeled[k][rows[:, None], idx] for k in keys}
     return {k: torch.cat([real[k], rel[k]], 1) for k in rel}
 
 
 def meta_train(agent: Agent, data: dict, dyn: Dynamics | None, cfg: Shared, start: int = 0,
-               after_iteration=lambda it, info: None):
+               after_iteration=lambda it, info: None, pool: ContextPool | None = None):
     """Algorithm 2 from iteration `start` on. `dyn`: the models of line 1 (None: no
     relabeling, the context is real data). `after_iteration(it, info)`: the run's bookkeeping
-    (evaluation, metrics, checkpoint), not part of the algorithm."""
+    (evaluation, metrics, checkpoint), not part of the algorithm. `pool`: `--real-context
+    pool`'s encoder pool (None: real context transitions come from the whole datasets)."""
     sch, T = cfg.schedule, len(data["train_ids"])
     frac = cfg.relabeling.relabel_frac if dyn is not None else 0.0
     device = data["train"].n.device
@@ -799,10 +908,12 @@ def meta_train(agent: Agent, data: dict, dyn: Dynamics | None, cfg: Shared, star
         # line 3: D_aug of every training task by Algorithm 1, rebuilt every iteration
         relabeled = relabel(data["ctx"], dyn, agent.encoder, agent.backbone, cfg.relabeling) \
             if dyn is not None else None
+        if pool is not None:
+            pool.refill()
         for _ in range(sch.steps_per_iter):                              # line 4
             rows = meta_batch_rows(sch.meta_batch, T, device)            # the meta-batch's tasks
             rl = data["train"].sample(rows, sch.batch)                   # line 10: RL batches
-            ctx = sample_context(data["ctx"], relabeled, rows, sch.context, frac)  # line 6
+            ctx = sample_context(pool or data["ctx"], relabeled, rows, sch.context, frac)  # l. 6
             info = agent.update(rl, ctx, rows)                           # lines 7, 9-11
         after_iteration(it + 1, info)
 
@@ -1006,6 +1117,12 @@ def train(cfg: Shared, make=None, resolve_fn=None) -> dict:
         relabels = isinstance(cfg, Config) and cfg.relabeling.relabel
         dyn = get_dynamics(cfg, fam, data["ctx"]) if relabels else None  # Alg. 2, line 1
     agent = make(cfg, fam, device)
+    pool = None
+    if cfg.data.real_context == "pool":
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(r.seed + 400)
+            pool = ContextPool(data["ctx"], cfg.data.pool_init, cfg.data.pool_refill,
+                               cfg.data.pool_refill_tasks)
     out = bk.run_dir(r.out_dir, r.env, agent.algo, r.tag, r.seed)
     out.mkdir(parents=True, exist_ok=True)
     ckpt_path, metrics = out / "ckpt.pt", out / "metrics.csv"
@@ -1013,13 +1130,17 @@ def train(cfg: Shared, make=None, resolve_fn=None) -> dict:
     state = {"it": 0, "train_s": 0.0, "eval_s": 0.0, "res": None}
     if ckpt_path.exists():
         ck = torch.load(ckpt_path, map_location=device, weights_only=False)
+        # a field the checkpoint lacks (added later) counts at its default, resolved here
+        added = {k: v for k, v in bk.flat(type(cfg)()).items() if k not in ck["config"]}
         differ = bk.config_mismatch(ck["config"], resolved, RESUME_FREE,
-                                    bk.flat(type(cfg)()))
+                                    bk.flat((resolve_fn or resolve)(bk.replace(cfg, **added))))
         if differ:
             raise bk.UserError(f"{ckpt_path} was written with another configuration ("
                                f"{', '.join(differ)} differ); use another --tag or --out-dir, "
                                f"or delete {out}")
         agent.load_state_dict(ck["agent"])
+        if pool is not None:
+            pool.load_state_dict(ck["pool"])
         state.update(it=ck["iteration"], train_s=ck["train_s"], eval_s=ck["eval_s"])
         torch.set_rng_state(ck["torch_rng"])
         bk.truncate_csv(metrics, state["it"])  # rows written after the checkpoint are redone
@@ -1049,13 +1170,14 @@ def train(cfg: Shared, make=None, resolve_fn=None) -> dict:
             bar.set_postfix(gc_test=f"{res['given_context_test']:.2f}",
                             os_test=f"{res['one_shot_test']:.2f}")
             bk.torch_save(ckpt_path, {"config": resolved, "agent": agent.state_dict(),
+                                      "pool": pool and pool.state_dict(),
                                       "iteration": it, "torch_rng": torch.get_rng_state(),
                                       "train_s": state["train_s"], "eval_s": state["eval_s"]})
         bar.update(1)
         state["t0"] = time.time()
 
     state["t0"] = time.time()
-    meta_train(agent, data, dyn, cfg, state["it"], after_iteration)
+    meta_train(agent, data, dyn, cfg, state["it"], after_iteration, pool)
     bar.close()
     res = state["res"] or evaluate_all(agent, cfg, data, r.seed + 100)  # resumed at the end
     final = {**{k: res[k] for k in HEADLINE}, "per_task": {k: res[k + "_tasks"] for k in HEADLINE},

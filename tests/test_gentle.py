@@ -40,9 +40,9 @@ class MeanModel:
     """A stand-in dynamics model that differs per task: M_i (row i) gives r = sum(a) + 10 i."""
     use_next_obs = False
 
-    def predict(self, obs, act):
-        i = torch.arange(obs.shape[0], dtype=act.dtype)[:, None]
-        return act.sum(-1) + 10 * i, None
+    def predict(self, obs, act, models=None):
+        i = torch.arange(obs.shape[0]) if models is None else models
+        return act.sum(-1) + 10 * i[:, None].to(act.dtype), None
 
 
 @pytest.mark.parametrize("ratio,n1,n2", [("1:3", 32, 96), ("1:0", 128, 0), ("1:1", 64, 64),
@@ -134,6 +134,102 @@ def test_context_batch_mix(tiny_data):
         for j in range(32):
             x = torch.cat([b["obs"][k, j], b["act"][k, j], b["rew"][k, j, None]])
             assert ((own == x).all(-1).any()) == (j < n_real), (k, j)  # real <=> in D_t
+
+
+def test_official_probing_labels_each_pair_by_its_own_and_n_other_models(tiny_data):
+    """--probing official: every source task's K pairs (its states, actions conditioned on its
+    own z) go to its own D_aug and to those of K2/K1 distinct other tasks, labelled there by the
+    receiving task's model; a target task gets K ego pairs plus a random number of others."""
+    cfg, fam, data, agent = setup(tiny_data, probing="official")
+    policy = agent.backbone.policy
+    with torch.no_grad():  # samples == tanh(mu)
+        policy.trunk[-1].bias[fam.act_dim:] = -100.0
+    seen = []
+    infer = agent.encoder.infer
+    agent.encoder.infer = lambda ctx: seen.append(infer(ctx)) or seen[-1]
+    torch.manual_seed(0)
+    out = relabel(data, agent, cfg)
+    K, T, n = 128, 10, 3
+    count, start, src = out["count"], out["start"], out["src"]
+    assert int(count.sum()) == T * (1 + n) * K and out["obs"].shape == (T * (1 + n) * K, 2)
+    assert (count >= K).all() and (count % K == 0).all() and count.min() < count.max()
+    target = torch.repeat_interleave(torch.arange(T), count)
+    torch.testing.assert_close(start, torch.cumsum(count, 0) - count)
+    # labels from the receiving task's model, actions from the source task's z
+    torch.testing.assert_close(out["rew"], out["act"].sum(-1) + 10 * target.float())
+    want = policy(out["obs"], seen[0][src], deterministic=True)
+    torch.testing.assert_close(out["act"], want, rtol=1e-5, atol=1e-5)
+    for i in range(T):
+        rows = slice(int(start[i]), int(start[i] + count[i]))
+        assert (src[rows] == i).sum() == K  # its own K pairs, the rest from other tasks
+    for j in range(T):  # each source's pairs reach itself and n distinct other tasks, K each
+        got = torch.bincount(target[src == j], minlength=T)
+        assert got[j] == K and (got > 0).sum() == 1 + n and set(got.tolist()) <= {0, K}
+    # the states are rows of the source task's dataset
+    obs = data["ctx"].obs
+    for k in (0, 500, 5000):
+        j = int(src[k])
+        assert (obs[j, :data["ctx"].n[j]] == out["obs"][k]).all(-1).any()
+    # a context batch of task t draws its relabeled part from t's own D_aug
+    rows = torch.tensor([7, 2, 9, 0])
+    b = gentle.sample_context(data["ctx"], out, rows, 32, 0.95)
+    torch.testing.assert_close(b["rew"][:, 2:], b["act"][:, 2:].sum(-1) + 10 * rows[:, None])
+
+
+def test_dynamics_predict_with_chosen_models_matches_own_rows():
+    """Dynamics.predict(models=m) labels row k with task m[k]'s ensemble: models = arange(T)
+    is the default, a permutation permutes the rows' labels."""
+    torch.manual_seed(0)
+    dyn = gentle.Dynamics(3, 2, 4, 2, 16, use_next_obs=True)
+    obs, act = torch.randn(3, 5, 4), torch.randn(3, 5, 2)
+    r, nxt = dyn.predict(obs, act)
+    r2, nxt2 = dyn.predict(obs, act, torch.arange(3))
+    torch.testing.assert_close(r2, r)
+    torch.testing.assert_close(nxt2, nxt)
+    perm = torch.tensor([2, 0, 1])
+    r3, _ = dyn.predict(obs[:, None].expand(-1, 3, -1, -1).reshape(9, 5, 4),
+                        act[:, None].expand(-1, 3, -1, -1).reshape(9, 5, 2),
+                        torch.arange(3).repeat(3))
+    for k in range(3):  # row 3k + m: obs of row k labelled by model m
+        for m in range(3):
+            own = dyn.predict(obs[k][None].expand(3, -1, -1), act[k][None].expand(3, -1, -1))[0]
+            torch.testing.assert_close(r3[3 * k + m], own[m], rtol=1e-5, atol=1e-5)
+    assert not torch.allclose(dyn.predict(obs, act, perm)[0], r)
+
+
+def test_context_pool_draws_real_transitions_from_its_refilled_subsets(tiny_data):
+    """--real-context pool: init rows per task at first; each refill replaces refill_tasks
+    random tasks' pools by `refill` fresh rows; context batches use only pooled rows."""
+    cfg, fam, data, agent = setup(tiny_data)
+    d = data["ctx"]
+    torch.manual_seed(0)
+    pool = gentle.ContextPool(d, 20, 40, 3)
+    assert pool.size.tolist() == [20] * 10 and pool.idx.shape == (10, 40)
+    before = pool.idx.clone()
+    pool.refill()
+    changed = (pool.size == 40)
+    assert 1 <= int(changed.sum()) <= 3
+    assert (pool.idx[~changed] == before[~changed]).all()
+    assert ((pool.idx < d.n[:, None]) & (pool.idx >= 0)).all()
+    rows = torch.tensor([3, 3, 8])
+    b = pool.sample(rows, 500)
+    for k, t in enumerate(rows.tolist()):
+        used = pool.idx[t, :pool.size[t]]
+        own = torch.cat([d.obs[t, used], d.act[t, used]], -1)
+        x = torch.cat([b["obs"][k], b["act"][k]], -1)
+        assert (x[:, None] == own[None]).all(-1).any(1).all()   # every row from the pool
+        assert len(torch.unique(x, dim=0)) <= int(pool.size[t]) < len(x)
+    # the real part of a context batch comes from the pool
+    rel = relabel(data, agent, cfg)
+    c = gentle.sample_context(pool, rel, torch.tensor([3]), 32, 0.5)
+    used = pool.idx[3, :pool.size[3]]
+    own = torch.cat([d.obs[3, used], d.act[3, used]], -1)
+    real = torch.cat([c["obs"][0, :16], c["act"][0, :16]], -1)
+    assert (real[:, None] == own[None]).all(-1).any(1).all()
+    state = pool.state_dict()
+    other = gentle.ContextPool(d, 20, 40, 3)
+    other.load_state_dict(state)
+    assert (other.idx == pool.idx).all() and (other.size == pool.size).all()
 
 
 class ZeroPriorProbe:
@@ -254,6 +350,26 @@ def test_end_to_end_outputs_and_resume(tiny_data, tmp_path, monkeypatch):
     assert strip_times(rows_b.strip().splitlines()[1:]) == strip_times(rows[1:])
 
 
+@pytest.mark.slow
+def test_official_probing_and_pool_run_and_resume(tiny_data, tmp_path, monkeypatch):
+    """--probing official --real-context pool end to end; the pool is in the checkpoint, so a
+    killed run resumes to the same result."""
+    kw = dict(data_dir=str(tiny_data), probing="official", real_context="pool", pool_init=30,
+              pool_refill=50, **TINY)
+    final = gentle.train(gentle.make_config(out_dir=str(tmp_path / "a"), **kw))
+    assert all(np.isfinite(final[k]) for k in gentle.HEADLINE)
+    with pytest.raises(KeyboardInterrupt):
+        kill_at_step(monkeypatch, 30, lambda: gentle.train(
+            gentle.make_config(out_dir=str(tmp_path / "b"), **kw)))
+    ck = torch.load(tmp_path / "b/point_robot/gentle/default/seed0/ckpt.pt", weights_only=False)
+    assert ck["iteration"] == 2 and ck["pool"]["idx"].shape == (10, 50)
+    assert gentle.train(gentle.make_config(out_dir=str(tmp_path / "b"), **kw)) == final
+    # the default draws differ: the switches change training
+    base = gentle.train(gentle.make_config(out_dir=str(tmp_path / "c"), data_dir=str(tiny_data),
+                                           **TINY))
+    assert base["given_context_test"] != final["given_context_test"]
+
+
 @pytest.mark.parametrize("args,msg", [
     (["--ratio", "1:-3"], "--ratio '1:-3'"), (["--ratio", "a:b"], "--ratio 'a:b'"),
     (["--ratio", "0:0"], "--ratio '0:0': K1 and K2 cannot both be 0"),
@@ -270,6 +386,11 @@ def test_end_to_end_outputs_and_resume(tiny_data, tmp_path, monkeypatch):
     (["--no-such-flag"], "Unrecognized options: --no-such-flag"),
     (["--quick", "--iterations", "7"], "--quick sets iterations=30; drop --quick"),
     (["--quick", "--relabel"], "--quick sets relabel=False"),
+    (["--probing", "all"], "--probing 'all': choose one of exact, official"),
+    (["--probing", "official", "--ratio", "1:12"], "K2/K1, must be a whole number from 0 to 9"),
+    (["--probing", "official", "--ratio", "2:3"], "--probing official --ratio 2:3"),
+    (["--real-context", "buffer"], "--real-context 'buffer': choose one of dataset, pool"),
+    (["--pool-init", "-5"], "--pool-init -5: must be positive"),
 ])
 def test_cli_errors(args, msg, tmp_path, capsys):
     """Every bad value ends at once (before any data is read or collected) in one line, exit 2."""
