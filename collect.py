@@ -57,6 +57,7 @@ import envs
 from bookkeeping import atomic_write, save_json, set_seed, torch_save
 
 DATA_KINDS = ("expert", "medium", "mixed")
+MIXED_SNAPSHOTS = 5  # a mixed dataset's snapshots, evenly along training (20 %, ..., 100 %)
 FORMAT_VERSION = 1
 
 
@@ -83,15 +84,24 @@ class SACConfig:
     log_std_max: float = 2.0
     eval_every: int = 10_000        # env steps between evaluations (and actor snapshots)
     eval_episodes: int = 1          # deterministic episodes per task per evaluation
+    # task-conditioned expert: ONE actor and critic pair for all tasks, the task's code
+    # (envs.task_codes) appended to the observation; `batch` then counts transitions across
+    # all tasks per update, and `steps` lock-step rounds (env steps per task)
+    conditioned: bool = False
+    task_code: str = "params"       # 'params' (the task's parameters) or 'onehot' (its id)
+    updates_per_round: int = 1      # conditioned: updates per round of one step in every task
 
 
 # CPU presets: smaller nets and budgets that fit this 2-core machine. Every field not listed
 # keeps the official value. Measured outcomes are in docs/datasets.md.
+# point_robot keeps one small expert per task (its own SAC is minutes); the MuJoCo families
+# train one task-conditioned expert (one update per round shared by all tasks).
 CPU_PRESETS: dict[str, dict] = {
     "point_robot": dict(hidden=64, batch=256, lr=1e-3, steps=24_000, seed_steps=1000,
                         capacity=24_000, eval_every=1000, eval_episodes=10),
-    **{name: dict(hidden=256, batch=256, lr=3e-4, steps=steps, seed_steps=5000,
-                  capacity=steps, eval_every=10_000, eval_episodes=1)
+    **{name: dict(hidden=256, batch=512, lr=3e-4, steps=steps, seed_steps=2000,
+                  capacity=steps, eval_every=10_000, eval_episodes=1, conditioned=True,
+                  task_code="params", updates_per_round=1)
        for name, steps in (("cheetah_vel", 200_000), ("cheetah_dir", 200_000),
                            ("ant_dir", 300_000), ("hopper_params", 300_000),
                            ("walker_params", 300_000))},
@@ -120,6 +130,9 @@ class CollectConfig:
         "episodes per task per dataset (0: family default, "
         f"{envs.describe('n_trajectories')})"))] = 0
     checkpoint_every: int = 0       # env steps between resumable checkpoints (0: eval_every)
+    use_experts: bool = True        # roll out experts/<env>/ when it matches these settings
+    export_experts: bool = False    # copy the snapshots behind the datasets to experts/<env>/
+    experts_dir: str = ""           # committed experts ("": the repository's experts/)
     threads: int = 0                # torch CPU threads (0: torch default)
     bench: bool = False             # print batched vs sequential SAC update rates and exit
 
@@ -191,13 +204,18 @@ def tanh_gaussian_sample(mu, std):
 
 
 @torch.no_grad()
-def actor_act(actor: Actor, obs: np.ndarray, sample: bool, device) -> np.ndarray:
+def actor_act(actor: Actor, obs: np.ndarray, sample: bool, device, codes=None) -> np.ndarray:
     """obs [n, obs_dim] (one row per task) -> actions [n, act_dim] in [-1, 1]: a sample of the
-    tanh-Gaussian, or its mode tanh(mu) when not `sample`."""
-    o = torch.as_tensor(obs, dtype=torch.float32, device=device).unsqueeze(1)
-    mu, std = actor(o)
+    tanh-Gaussian, or its mode tanh(mu) when not `sample`. `codes` [n, d]: the tasks' codes,
+    appended to the observations (a conditioned actor); an actor of one net acts for all rows,
+    one of n nets row k with net k."""
+    o = torch.as_tensor(obs, dtype=torch.float32, device=device)
+    if codes is not None:
+        o = torch.cat([o, torch.as_tensor(codes, device=device)], -1)
+    shared = actor.net.net[0].weight.shape[0] == 1
+    mu, std = actor(o[None] if shared else o[:, None])            # [1, n, .] or [n, 1, .]
     a = tanh_gaussian_sample(mu, std)[0] if sample else torch.tanh(mu)
-    return a.squeeze(1).cpu().numpy()
+    return (a[0] if shared else a[:, 0]).cpu().numpy()
 
 
 class DoubleQ(nn.Module):
@@ -224,10 +242,15 @@ def soft_update(target: nn.Module, source: nn.Module, tau: float):
 
 
 class SAC:
-    def __init__(self, n, obs_dim, act_dim, cfg: SACConfig, device="cpu"):
+    """n SAC agents trained as one (per-task experts), or with `codes` [n_tasks, d] one agent
+    whose inputs carry the task's code (the task-conditioned expert; n = 1)."""
+
+    def __init__(self, n, obs_dim, act_dim, cfg: SACConfig, device="cpu", codes=None):
         self.n, self.cfg, self.device = n, cfg, torch.device(device)
-        self.actor = Actor(n, obs_dim, act_dim, cfg).to(self.device)
-        self.critic = DoubleQ(n, obs_dim, act_dim, cfg).to(self.device)
+        self.codes = None if codes is None else torch.as_tensor(codes, device=self.device)
+        obs_in = obs_dim + (0 if codes is None else self.codes.shape[1])
+        self.actor = Actor(n, obs_in, act_dim, cfg).to(self.device)
+        self.critic = DoubleQ(n, obs_in, act_dim, cfg).to(self.device)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.log_alpha = torch.full((n,), math.log(cfg.init_alpha), device=self.device,
                                     requires_grad=True)
@@ -238,7 +261,15 @@ class SAC:
         self.updates = 0
 
     def act(self, obs: np.ndarray, sample: bool) -> np.ndarray:
-        return actor_act(self.actor, obs, sample, self.device)
+        """obs [n_tasks, obs_dim] -> actions [n_tasks, act_dim], row k for task k."""
+        return actor_act(self.actor, obs, sample, self.device, self.codes)
+
+    def batch(self, replay: Replay) -> dict:
+        """An update's batch: per task `cfg.batch` rows of its own replay [n, B, .], or for
+        the conditioned expert `cfg.batch` rows across all tasks [1, B, .]."""
+        if self.codes is None:
+            return replay.sample(self.cfg.batch)
+        return replay.sample_across(self.cfg.batch, self.codes)
 
     def update(self, obs, act, rew, next_obs, not_done) -> dict:
         """One SAC step for every task. Inputs [n, B, dim]; rew, not_done [n, B]."""
@@ -293,6 +324,13 @@ class SAC:
         self.updates = sd["updates"]
 
 
+def make_sac(fam: envs.Family, cfg: SACConfig, device) -> SAC:
+    """Per-task experts (one net per task) or the task-conditioned expert (one net)."""
+    if not cfg.conditioned:
+        return SAC(fam.n_tasks, fam.obs_dim, fam.act_dim, cfg, device)
+    return SAC(1, fam.obs_dim, fam.act_dim, cfg, device, envs.task_codes(fam.name, cfg.task_code))
+
+
 class Replay:
     """Per-task FIFO replay, one tensor [n, capacity, dim] per field; all tasks fill in step."""
 
@@ -313,6 +351,16 @@ class Replay:
         idx = torch.randint(0, self.size, (self.n, batch), device=self.device)
         rows = torch.arange(self.n, device=self.device)[:, None]
         return {k: v[rows, idx] for k, v in self.data.items()}  # each [n, batch, ...]
+
+    def sample_across(self, batch: int, codes: torch.Tensor) -> dict:
+        """One batch [1, batch, ...] drawn uniformly over every task's rows (all tasks fill in
+        step), each observation with its task's code [n, d] appended."""
+        task = torch.randint(0, self.n, (batch,), device=self.device)
+        idx = torch.randint(0, self.size, (batch,), device=self.device)
+        out = {k: v[task, idx][None] for k, v in self.data.items()}
+        for k in ("obs", "next_obs"):
+            out[k] = torch.cat([out[k], codes[task][None]], -1)
+        return out
 
     def state_dict(self) -> dict:
         return {"size": self.size, "ptr": self.ptr,
@@ -479,9 +527,18 @@ def load_dataset(family: str, kind: str = "expert", data_dir="data") -> Dataset:
 # ---------------------------------------------------------------------------------------------
 # Expert training (resumable)
 # ---------------------------------------------------------------------------------------------
+def _bool(text: str) -> bool:
+    if text.lower() not in ("true", "false", "1", "0"):
+        raise ValueError(text)
+    return text.lower() in ("true", "1")
+
+
+_bool.__name__ = "bool (true or false)"
+
+
 def parse_overrides(text: str, cls):
     """"a=1,b=2.5" -> {"a": 1, "b": 2.5}, typed by the dataclass `cls`' field types."""
-    types = {f.name: {"int": int, "float": float, "str": str}.get(f.type, f.type)
+    types = {f.name: {"int": int, "float": float, "str": str, "bool": _bool}.get(f.type, f.type)
              for f in dataclasses.fields(cls)}
     out = {}
     for item in filter(None, (t.strip() for t in text.split(","))):
@@ -511,11 +568,20 @@ def resolved_sac(cfg: CollectConfig) -> SACConfig:
 def check_config(cfg: CollectConfig):
     envs.get_family(cfg.env)
     sac_preset(cfg.env, cfg.preset)
-    parse_overrides(cfg.sac, SACConfig)
+    sac = resolved_sac(cfg)
+    if sac.task_code not in envs.TASK_CODES:
+        raise ValueError(f"--sac task_code={sac.task_code}: choose one of "
+                         f"{', '.join(envs.TASK_CODES)}")
+    if sac.updates_per_round < 1:
+        raise ValueError(f"--sac updates_per_round={sac.updates_per_round}: must be >= 1")
     for k in cfg.kinds.split(","):
         if k not in DATA_KINDS:
             raise ValueError(f"unknown dataset kind {k!r} in --kinds; choose from "
                              f"{', '.join(DATA_KINDS)}")
+    if "mixed" in cfg.kinds.split(",") and 0 < cfg.n_trajectories < MIXED_SNAPSHOTS:
+        raise ValueError(f"--n-trajectories {cfg.n_trajectories}: a mixed dataset needs at "
+                         f"least {MIXED_SNAPSHOTS} (one episode per snapshot); or drop mixed "
+                         f"from --kinds")
     for k in ("seed", "steps", "n_trajectories", "checkpoint_every", "threads"):
         if getattr(cfg, k) < 0:
             raise ValueError(f"--{k.replace('_', '-')} {getattr(cfg, k)}: must be >= 0")
@@ -543,7 +609,7 @@ def train_experts(cfg: CollectConfig) -> Path:
     ckpt_every = cfg.checkpoint_every or sac_cfg.eval_every
 
     set_seed(cfg.seed)
-    agent = SAC(n, fam.obs_dim, fam.act_dim, sac_cfg, cfg.device)
+    agent = make_sac(fam, sac_cfg, cfg.device)
     replay = Replay(n, sac_cfg.capacity, fam.obs_dim, fam.act_dim, cfg.device)
     venv = envs.TaskVecEnv(cfg.env, tasks, seed=cfg.seed)
     obs, _ = venv.reset()
@@ -598,7 +664,8 @@ def train_experts(cfg: CollectConfig) -> Path:
         obs = next_obs
         step += 1
         if step > sac_cfg.seed_steps:
-            info = agent.update(**replay.sample(sac_cfg.batch))
+            for _ in range(sac_cfg.updates_per_round if sac_cfg.conditioned else 1):
+                info = agent.update(**agent.batch(replay))
         if step % sac_cfg.eval_every == 0 or step == sac_cfg.steps:
             ret = rollout(cfg.env, tasks, lambda o: agent.act(o, sample=False),
                           sac_cfg.eval_episodes, cfg.seed + 100)[0].mean(1)
@@ -636,14 +703,19 @@ def summarize(history: dict):
 # Datasets from checkpoints: expert / medium / mixed (paper Table 4)
 # ---------------------------------------------------------------------------------------------
 def _actor_from(run: Path, fam: envs.Family, sac_cfg: SACConfig, steps_per_task, device):
-    """An Actor whose task-k weights come from the snapshot at steps_per_task[k]."""
+    """An Actor of one net per task whose task-k weights come from the snapshot at
+    steps_per_task[k] (a conditioned snapshot's single net, or its own net of a per-task
+    snapshot), and the task codes it needs (None for per-task experts)."""
     snaps = {s: torch.load(run / f"actor_step{s}.pt", map_location=device)
              for s in set(steps_per_task)}
-    sd = {k: torch.stack([snaps[s][k][t] for t, s in enumerate(steps_per_task)])
+    sd = {k: torch.stack([snaps[s][k][0 if sac_cfg.conditioned else t]
+                          for t, s in enumerate(steps_per_task)])
           for k in snaps[steps_per_task[0]]}
-    actor = Actor(fam.n_tasks, fam.obs_dim, fam.act_dim, sac_cfg).to(device)
+    codes = envs.task_codes(fam.name, sac_cfg.task_code) if sac_cfg.conditioned else None
+    obs_in = fam.obs_dim + (0 if codes is None else codes.shape[1])
+    actor = Actor(fam.n_tasks, obs_in, fam.act_dim, sac_cfg).to(device)
     actor.load_state_dict(sd)
-    return actor
+    return actor, codes
 
 
 def choose_checkpoints(history: dict, kind: str) -> list[list[int]]:
@@ -659,16 +731,24 @@ def choose_checkpoints(history: dict, kind: str) -> list[list[int]]:
         mid = 0.5 * (np.array(history["random"]) + rets[-1])
         best = np.abs(rets - mid).argmin(0)
         return [[steps[j]] for j in best]
-    picks = [steps[int(np.abs(np.array(steps) - f * steps[-1]).argmin())]
-             for f in (0.2, 0.4, 0.6, 0.8, 1.0)]
+    picks = [steps[int(np.abs(np.array(steps) - (k + 1) / MIXED_SNAPSHOTS * steps[-1]).argmin())]
+             for k in range(MIXED_SNAPSHOTS)]
     return [picks for _ in range(n_tasks)]
 
 
+def load_history(run: Path) -> dict:
+    """The evaluation history of a SAC run folder (its checkpoint) or of committed experts."""
+    if (run / MANIFEST).exists():
+        return json.loads((run / MANIFEST).read_text())["history"]
+    return torch.load(run / "ckpt.pt", weights_only=False)["history"]
+
+
 def make_datasets(cfg: CollectConfig, run: Path) -> list[Path]:
+    """expert / medium / mixed by rollouts of the snapshots in `run` (a SAC run folder or a
+    committed experts folder)."""
     fam = envs.get_family(cfg.env)
     sac_cfg = resolved_sac(cfg)
-    ck = torch.load(run / "ckpt.pt", weights_only=False)
-    history = ck["history"]
+    history = load_history(run)
     n_traj = cfg.n_trajectories or fam.defaults.n_trajectories
     written = []
     for kind in cfg.kinds.split(","):
@@ -686,10 +766,12 @@ def make_datasets(cfg: CollectConfig, run: Path) -> list[Path]:
         share = [n_traj // n_parts + (i < n_traj % n_parts) for i in range(n_parts)]
         parts, part_returns = [], []
         for i in range(n_parts):
-            actor = _actor_from(run, fam, sac_cfg, [p[i] for p in picks], cfg.device)
-            ret, trans = rollout(cfg.env, list(range(fam.n_tasks)),
-                                 lambda o: actor_act(actor, o, True, cfg.device),
-                                 share[i], cfg.seed + 1 + 1000 * i, record=True)
+            actor, codes = _actor_from(run, fam, sac_cfg, [p[i] for p in picks], cfg.device)
+            with torch.random.fork_rng(devices=[]):  # the data depends on the snapshots alone
+                torch.manual_seed(cfg.seed + 1 + 1000 * i)
+                ret, trans = rollout(cfg.env, list(range(fam.n_tasks)),
+                                     lambda o: actor_act(actor, o, True, cfg.device, codes),
+                                     share[i], cfg.seed + 1 + 1000 * i, record=True)
             if i:  # episode ids continue across the parts of a mixed dataset
                 for k, t in enumerate(trans):
                     t["episode"] = t["episode"] + sum(share[:i])
@@ -711,6 +793,64 @@ def make_datasets(cfg: CollectConfig, run: Path) -> list[Path]:
               f"(min {r.min():.2f}, max {r.max():.2f})")
         written.append(npz)
     return written
+
+
+# ---------------------------------------------------------------------------------------------
+# Committed experts: the snapshots behind the datasets, small enough for git
+# ---------------------------------------------------------------------------------------------
+EXPERTS_DIR = Path(__file__).resolve().parent / "experts"
+MANIFEST = "manifest.json"
+
+
+def experts_dir(cfg: CollectConfig) -> Path:
+    return Path(cfg.experts_dir or EXPERTS_DIR) / cfg.env
+
+
+def committed_experts(cfg: CollectConfig) -> Path | None:
+    """The committed experts folder of this family when it was trained with these settings."""
+    d = experts_dir(cfg)
+    try:
+        manifest = json.loads((d / MANIFEST).read_text())
+    except (OSError, ValueError):
+        return None
+    return d if manifest.get("key") == _run_key(cfg, resolved_sac(cfg)) else None
+
+
+def export_experts(cfg: CollectConfig, run: Path) -> Path:
+    """Copy the actor snapshots that expert, medium and mixed use to experts/<family>/, with a
+    manifest: the run's settings, its evaluation history, and each dataset's per-task return
+    as collected here (rollouts on another CPU differ slightly: MuJoCo is not bit-portable)."""
+    history, d = load_history(run), experts_dir(cfg)
+    steps = sorted({s for kind in DATA_KINDS for p in choose_checkpoints(history, kind)
+                    for s in p})
+    d.mkdir(parents=True, exist_ok=True)
+    for old in d.glob("actor_step*.pt"):
+        old.unlink()
+    for s in steps:
+        (d / f"actor_step{s}.pt").write_bytes((run / f"actor_step{s}.pt").read_bytes())
+    returns = {}
+    for kind in DATA_KINDS:
+        side = dataset_paths(cfg.data_dir, cfg.env, kind)[1]
+        if side.exists():
+            returns[kind] = json.loads(side.read_text())["dataset_return"]
+    save_json(d / MANIFEST, {"key": _run_key(cfg, resolved_sac(cfg)), "snapshots": steps,
+                             "history": history, "dataset_return": returns,
+                             "command": "python collect.py " + " ".join(sys.argv[1:])})
+    return d
+
+
+def build_datasets(cfg: CollectConfig) -> list[Path]:
+    """The family's datasets: rolled out from the committed experts when they match these
+    settings (minutes), else from newly trained ones (hours)."""
+    src = committed_experts(cfg) if cfg.use_experts else None
+    if src is not None:
+        print(f"[collect] {cfg.env}: rolling out the committed experts in {src}")
+    else:
+        src = train_experts(cfg)
+    paths = make_datasets(cfg, src)
+    if cfg.export_experts and src != experts_dir(cfg):
+        print(f"[collect] experts written to {export_experts(cfg, src)}")
+    return paths
 
 
 # ---------------------------------------------------------------------------------------------
@@ -762,8 +902,7 @@ def main(argv=None):
         return
     t0 = time.time()
     try:
-        run = train_experts(cfg)
-        make_datasets(cfg, run)
+        build_datasets(cfg)
     except (DatasetError, bk.UserError) as e:
         bk.fail(str(e))
     print(f"[collect] {cfg.env}: done in {time.time() - t0:.0f} s")

@@ -91,6 +91,36 @@ def rand_params_tasks(nbody: int, nv: int, ngeom: int, n: int = 20) -> list[dict
              for name, base in RAND_PARAM_FIELDS} for _ in range(n)]
 
 
+TASK_CODES = ("params", "onehot")
+
+
+def task_codes(family: str, kind: str = "params") -> np.ndarray:
+    """What a task-conditioned SAC expert sees of each task, [n_tasks, d] float32 in [-1, 1]:
+    `params` the task's parameters (point_robot's goal, ant_dir's angle as (cos, sin),
+    cheetah_vel's speed rescaled from [0, 6], cheetah_dir's direction, hopper / walker's
+    log-multipliers over the log range), `onehot` the task id."""
+    fam = get_family(family)
+    if kind == "onehot":
+        return np.eye(fam.n_tasks, dtype=np.float32)
+    if kind != "params":
+        raise ValueError(f"task code {kind!r}: choose one of {', '.join(TASK_CODES)}")
+    codes = []
+    for t in fam.tasks:
+        if "goal" in t:
+            c = t["goal"]
+        elif family == "ant_dir":
+            c = [np.cos(t["direction"]), np.sin(t["direction"])]
+        elif "velocity" in t:
+            c = [t["velocity"] / 3.0 - 1.0]
+        elif "direction" in t:
+            c = [t["direction"]]
+        else:  # base ** U(-3, 3) multipliers -> U(-1, 1)
+            c = np.concatenate([np.log(t[f"{name}_multiplier"]) / (3.0 * np.log(base))
+                                for name, base in RAND_PARAM_FIELDS])
+        codes.append(np.asarray(c, np.float32))
+    return np.stack(codes)
+
+
 # ---------------------------------------------------------------------------------------------
 # Shared env plumbing
 # ---------------------------------------------------------------------------------------------

@@ -1060,7 +1060,7 @@ def load_data(cfg: Shared, fam, device):
               f"(python collect.py --env {r.env} --data-dir {r.data_dir})")
         c = collect.CollectConfig(env=r.env, data_dir=r.data_dir, seed=0, device=r.device,
                                   steps=QUICK_COLLECT_STEPS if r.quick else 0)
-        collect.make_datasets(c, collect.train_experts(c))
+        collect.build_datasets(c)
         return load_data(cfg, fam, device)
     train_ids = fam.train_ids[:cfg.data.n_train_tasks]
     obs = np.concatenate([expert.task(t)["obs"] for t in train_ids])

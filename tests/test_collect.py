@@ -279,3 +279,85 @@ def test_loader_refuses_every_bad_field(tmp_path, change, msg):
     _write_raw(tmp_path, arrays, meta)
     with pytest.raises(collect.DatasetError, match=msg):
         collect.load_dataset("point_robot", "expert", tmp_path)
+
+
+# ------------------------------------------------------------- task-conditioned expert
+def test_task_codes_tell_tasks_apart_in_the_unit_box():
+    for name, fam in envs.FAMILIES.items():
+        c = envs.task_codes(name)
+        assert c.dtype == np.float32 and len(c) == fam.n_tasks and np.abs(c).max() <= 1.0
+        assert len(np.unique(c.round(4), axis=0)) == fam.n_tasks, name
+    th = envs.get_family("ant_dir").tasks[3]["direction"]
+    np.testing.assert_allclose(envs.task_codes("ant_dir")[3], [np.cos(th), np.sin(th)], 1e-6)
+    assert envs.task_codes("hopper_params").shape == (20, 5 + 15 + 6 + 15)
+    np.testing.assert_array_equal(envs.task_codes("cheetah_vel", "onehot"), np.eye(20))
+    with pytest.raises(ValueError, match="task code 'id': choose one of params, onehot"):
+        envs.task_codes("ant_dir", "id")
+
+
+def test_conditioned_batch_mixes_tasks_and_carries_each_rows_code():
+    """One batch of B rows across all tasks (not B per task), each observation followed by the
+    code of the task its row came from; the actor acts for every task with one net."""
+    fam = envs.get_family("point_robot")
+    cfg = collect.SACConfig(hidden=16, batch=300, conditioned=True)
+    agent = collect.make_sac(fam, cfg, "cpu")
+    assert agent.actor.net.net[0].weight.shape == (1, 2 + 2, 16)
+    replay = collect.Replay(20, 50, 2, 2)
+    for _ in range(30):  # the task id in the reward, to check the codes against
+        replay.add(obs=np.random.randn(20, 2), act=np.zeros((20, 2)), rew=np.arange(20.0),
+                   next_obs=np.random.randn(20, 2), not_done=np.ones(20))
+    b = agent.batch(replay)
+    assert b["obs"].shape == (1, 300, 4) and b["rew"].shape == (1, 300)
+    task = b["rew"][0].long()
+    codes = torch.as_tensor(envs.task_codes("point_robot"))
+    torch.testing.assert_close(b["obs"][0, :, 2:], codes[task])
+    torch.testing.assert_close(b["next_obs"][0, :, 2:], codes[task])
+    assert len(task.unique()) > 15
+    agent.update(**b)
+    obs = np.random.randn(20, 2).astype(np.float32)
+    a = agent.act(obs, sample=False)
+    with torch.no_grad():
+        one = torch.tanh(agent.actor(torch.cat([torch.as_tensor(obs[5]), codes[5]])[None, None])[0])
+    np.testing.assert_allclose(a[5], one[0, 0].numpy(), rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.slow
+def test_conditioned_expert_trains_resumes_and_rebuilds_from_committed_experts(tmp_path):
+    """The conditioned expert end to end on point_robot: the stacked per-task actor that rolls
+    out the datasets acts exactly as the conditioned net; exported experts rebuild the same
+    datasets on a fresh data folder without training."""
+    sac = TINY + ",conditioned=True,updates_per_round=2,batch=128"
+    cfg = collect.CollectConfig(env="point_robot", data_dir=str(tmp_path / "d"), steps=600,
+                                sac=sac, n_trajectories=5, export_experts=True,
+                                experts_dir=str(tmp_path / "experts"))
+    collect.build_datasets(cfg)
+    run = tmp_path / "d/point_robot/sac"
+    ck = torch.load(run / "ckpt.pt", weights_only=False)
+    fam = envs.get_family("point_robot")
+    sac_cfg = collect.resolved_sac(cfg)
+    assert ck["agent"]["updates"] == 2 * (600 - sac_cfg.seed_steps)  # 2 per round
+    actor, codes = collect._actor_from(run, fam, sac_cfg, [600] * 20, "cpu")
+    agent = collect.make_sac(fam, sac_cfg, "cpu")
+    agent.actor.load_state_dict(torch.load(run / "actor_step600.pt"))
+    obs = np.random.randn(20, 2).astype(np.float32)
+    np.testing.assert_allclose(collect.actor_act(actor, obs, False, "cpu", codes),
+                               agent.act(obs, False), rtol=1e-5, atol=1e-6)
+    exp = tmp_path / "experts/point_robot"
+    manifest = json.loads((exp / "manifest.json").read_text())
+    files = sorted(p.name for p in exp.glob("actor_step*.pt"))
+    assert files == sorted(f"actor_step{s}.pt" for s in manifest["snapshots"])
+    assert set(manifest["dataset_return"]) == set(collect.DATA_KINDS)
+    # a fresh data folder: the committed experts are rolled out, nothing is trained
+    fresh = dataclasses.replace(cfg, data_dir=str(tmp_path / "fresh"), export_experts=False)
+    assert collect.committed_experts(fresh) == exp
+    with pytest.MonkeyPatch.context() as m:
+        m.setattr(collect, "train_experts", lambda c: pytest.fail("trained instead"))
+        collect.build_datasets(fresh)
+    for kind in collect.DATA_KINDS:
+        a = collect.load_dataset("point_robot", kind, tmp_path / "d")
+        b = collect.load_dataset("point_robot", kind, tmp_path / "fresh")
+        for k in collect.FIELDS:  # point_robot is numpy physics: equal on one machine
+            np.testing.assert_array_equal(a.arrays[k], b.arrays[k])
+    # other settings do not match the committed experts
+    other = dataclasses.replace(fresh, seed=1)
+    assert collect.committed_experts(other) is None
