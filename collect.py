@@ -35,11 +35,15 @@ Run: `python collect.py --env point_robot` (CPU preset, < 10 min here) or
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import dataclasses
 import json
 import math
+import os
+import subprocess
 import sys
+import warnings
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -133,6 +137,8 @@ class CollectConfig:
     use_experts: bool = True        # roll out experts/<env>/ when it matches these settings
     export_experts: bool = False    # copy the snapshots behind the datasets to experts/<env>/
     experts_dir: str = ""           # committed experts ("": the repository's experts/)
+    export_minari: bool = False     # write the --kinds datasets as Minari datasets and exit
+    minari_dir: str = ""            # Minari's datasets folder ("": MINARI_DATASETS_PATH or ~/.minari/datasets)
     threads: int = 0                # torch CPU threads (0: torch default)
     bench: bool = False             # print batched vs sequential SAC update rates and exit
 
@@ -481,12 +487,16 @@ def _check_arrays(a: dict, fam: envs.Family, path):
         raise DatasetError(f"{path}: actions leave the policy box [-1, 1]")
 
 
-def load_dataset(family: str, kind: str = "expert", data_dir="data") -> Dataset:
-    """Load and check `<data_dir>/<family>/<kind>.npz` + its sidecar. Raises DatasetError
-    saying what is wrong (missing, unreadable, another family, bad shapes, non-finite)."""
+def load_dataset(family: str, kind: str = "expert", data_dir="data", source: str = "npz",
+                 minari_dir: str = "") -> Dataset:
+    """Load and check `<data_dir>/<family>/<kind>.npz` + its sidecar (or, `source` "minari",
+    the family's exported Minari datasets). Raises DatasetError saying what is wrong
+    (missing, unreadable, another family, bad shapes, non-finite)."""
     fam = envs.get_family(family)
     if kind not in DATA_KINDS:
         raise DatasetError(f"unknown dataset kind {kind!r}; choose one of {', '.join(DATA_KINDS)}")
+    if source == "minari":
+        return load_minari(family, kind, minari_dir)
     npz, side = dataset_paths(data_dir, family, kind)
     hint = f"run `python collect.py --env {family} --data-dir {data_dir}` to create it"
     for p in (npz, side):
@@ -521,6 +531,138 @@ def load_dataset(family: str, kind: str = "expert", data_dir="data") -> Dataset:
     if len(arrays["rew"]) != meta.get("n_transitions"):
         raise DatasetError(f"{npz}: {len(arrays['rew'])} transitions but the sidecar says "
                            f"{meta.get('n_transitions')}; the files do not belong together")
+    return Dataset(family, kind, arrays, meta)
+
+
+# ---------------------------------------------------------------------------------------------
+# Minari: one local Minari dataset per task and kind, and back (the same arrays and sidecar)
+# ---------------------------------------------------------------------------------------------
+MINARI_INSTALL = "pip install 'minari[hdf5]==0.5.4'"
+
+
+def minari_id(family: str, task: int, kind: str) -> str:
+    """Minari's namespace/name-vN form, e.g. gentle/cheetah_vel/task07/expert-v0."""
+    return f"gentle/{family}/task{task:02d}/{kind}-v0"
+
+
+@contextlib.contextmanager
+def _minari(minari_dir: str):
+    """The minari module, with MINARI_DATASETS_PATH set to `minari_dir` meanwhile when one is
+    given (minari reads it on every call)."""
+    try:
+        import minari
+    except ImportError:
+        raise DatasetError(f"Minari is not installed; {MINARI_INSTALL}") from None
+    old = os.environ.get("MINARI_DATASETS_PATH")
+    if minari_dir:
+        os.environ["MINARI_DATASETS_PATH"] = str(Path(minari_dir).resolve())
+    try:
+        yield minari
+    finally:
+        if old is None:
+            os.environ.pop("MINARI_DATASETS_PATH", None)
+        else:
+            os.environ["MINARI_DATASETS_PATH"] = old
+
+
+def git_commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                              text=True, cwd=Path(__file__).parent, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def export_minari(family: str, kind: str, data_dir, minari_dir: str = "") -> list[str]:
+    """Write `<data_dir>/<family>/<kind>.npz` as one Minari dataset per task. Per episode:
+    observations (T + 1: the states, then the last next_obs), actions, rewards, terminations,
+    truncations; the env spec (gymnasium id, task kwargs) so `recover_environment()` builds the
+    task's env where `envs` is importable; ref_max_score / ref_min_score the task's expert and
+    uniform-random evaluation returns; our JSON sidecar under the key `gentle`."""
+    ds, fam = load_dataset(family, kind, data_dir), envs.get_family(family)
+    with _minari(minari_dir) as minari:
+        return _export_minari(minari, ds, fam, kind)
+
+
+def _export_minari(minari, ds: Dataset, fam: envs.Family, kind: str) -> list[str]:
+    import gymnasium as gym
+    from minari.data_collector import EpisodeBuffer
+    family = fam.name
+    meta = ds.meta
+    expert_ret = meta.get("checkpoint_returns", {})
+    expert_ret = expert_ret[max(expert_ret, key=int)] if expert_ret else None
+    commit, ids = git_commit(), []
+    for t in sorted(set(ds.arrays["task"].tolist())):
+        rows = ds.task(t)
+        ends = np.flatnonzero(np.diff(rows["episode"], append=-1) != 0) + 1
+        buffers, start = [], 0
+        for e, end in enumerate(ends):
+            ep = {k: v[start:end] for k, v in rows.items()}
+            if (ep["next_obs"][:-1] != ep["obs"][1:]).any():
+                raise DatasetError(f"{family} {kind} task {t} episode {e}: next_obs[t] != "
+                                   f"obs[t+1], which Minari's observations cannot hold")
+            buffers.append(EpisodeBuffer(
+                id=e, observations=np.concatenate([ep["obs"], ep["next_obs"][-1:]]),
+                actions=ep["act"], rewards=ep["rew"], terminations=ep["terminated"],
+                truncations=ep["truncated"], infos={}))
+            start = end
+        did = minari_id(family, t, kind)
+        if did in minari.list_local_datasets():
+            minari.delete_dataset(did)
+        spec = dataclasses.replace(gym.spec(fam.gym_id), kwargs={"task": t})
+        with warnings.catch_warnings():  # no contact e-mail to give
+            warnings.filterwarnings("ignore", "`author_email` is set to None")
+            minari.create_dataset_from_buffers(
+                did, buffers, env=spec, eval_env=spec, author="GENTLE reference implementation",
+                algorithm_name=f"SAC expert ({meta.get('preset', '?')} preset), {kind}",
+                code_permalink=f"GENTLE reference implementation @ {commit}",
+                ref_max_score=None if expert_ret is None else float(expert_ret[t]),
+                ref_min_score=None if "random_return" not in meta
+                else float(meta["random_return"][t]),
+                description=f"GENTLE {family} task {t} ({_task_split(fam, t)}), {kind} data; "
+                            f"task parameters {json.dumps(fam.tasks[t])}",
+                requirements=["mujoco==3.3.0", "gymnasium==1.4.0"])
+        d = minari.load_dataset(did)
+        d.storage.update_metadata({"gentle": json.dumps({
+            **meta, "task": t, "task_params": fam.tasks[t], "split": _task_split(fam, t),
+            "commit": commit})})
+        ids.append(did)
+    return ids
+
+
+def _task_split(fam: envs.Family, t: int) -> str:
+    return "/".join(s for s, ids in (("train", fam.train_ids), ("test", fam.test_ids))
+                    if t in ids)
+
+
+def load_minari(family: str, kind: str, minari_dir: str = "") -> Dataset:
+    """The Minari datasets of `export_minari` back as one Dataset (the npz arrays, the sidecar)."""
+    with _minari(minari_dir) as minari:
+        return _load_minari(minari, envs.get_family(family), kind)
+
+
+def _load_minari(minari, fam: envs.Family, kind: str) -> Dataset:
+    family = fam.name
+    local = minari.list_local_datasets()
+    missing = [minari_id(family, t, kind) for t in range(fam.n_tasks)
+               if minari_id(family, t, kind) not in local]
+    if missing:
+        raise DatasetError(f"no Minari dataset {missing[0]} (and {len(missing) - 1} more "
+                           f"missing) under {os.environ.get('MINARI_DATASETS_PATH', '~/.minari/datasets')}; export it "
+                           f"with `python collect.py --env {family} --export-minari`")
+    parts, meta = [], None
+    for t in range(fam.n_tasks):
+        d = minari.load_dataset(minari_id(family, t, kind))
+        meta = meta or json.loads(d.storage.metadata["gentle"])
+        for e, ep in enumerate(d.iterate_episodes()):
+            n = len(ep.rewards)
+            parts.append({"obs": ep.observations[:-1], "act": ep.actions, "rew": ep.rewards,
+                          "next_obs": ep.observations[1:], "terminated": ep.terminations,
+                          "truncated": ep.truncations, "task": np.full(n, t),
+                          "episode": np.full(n, e)})
+    arrays = {k: np.concatenate([p[k] for p in parts]).astype(t) for k, t in FIELDS.items()}
+    _check_arrays(arrays, fam, minari_id(family, 0, kind))
+    meta = {k: v for k, v in meta.items() if k not in ("task", "task_params", "split", "commit")}
     return Dataset(family, kind, arrays, meta)
 
 
@@ -902,6 +1044,11 @@ def main(argv=None):
         return
     t0 = time.time()
     try:
+        if cfg.export_minari:
+            for kind in cfg.kinds.split(","):
+                ids = export_minari(cfg.env, kind, cfg.data_dir, cfg.minari_dir)
+                print(f"[collect] {kind}: {len(ids)} Minari datasets, {ids[0]} ... {ids[-1]}")
+            return
         build_datasets(cfg)
     except (DatasetError, bk.UserError) as e:
         bk.fail(str(e))

@@ -494,7 +494,9 @@ def make_env(family: str, task: int = 0, **kwargs) -> gym.Env:
 
 for _f in FAMILIES.values():
     if _f.gym_id not in gym.registry:
-        gym.register(id=_f.gym_id, entry_point=_f.env_cls, max_episode_steps=_f.max_steps)
+        # a string entry point: gymnasium can then serialise the spec (Minari stores it)
+        gym.register(id=_f.gym_id, entry_point=f"envs:{_f.env_cls.__name__}",
+                     max_episode_steps=_f.max_steps)
 
 
 # ---------------------------------------------------------------------------------------------

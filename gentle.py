@@ -93,6 +93,11 @@ class Data:
     """the encoder's data: expert, medium or mixed (Table 4); the policy's is always expert"""
     timeout_terminal: bool = True
     """the last transition of every episode is terminal (official loader)"""
+    data_source: str = "npz"
+    """npz (<data-dir>/<env>/*.npz, collected when missing) or minari (datasets exported by
+    `collect.py --export-minari`; never collected)"""
+    minari_dir: str = ""
+    """Minari's datasets folder ("": MINARI_DATASETS_PATH or ~/.minari/datasets)"""
     real_context: str = "dataset"
     """where a context batch's real transitions come from: dataset (the task's whole D_i) or
     pool (official: a small per-task encoder pool, partly refilled every iteration)"""
@@ -282,6 +287,8 @@ def resolve_shared(cfg: Shared, quick: dict) -> Shared:
     if cfg.data.context_data not in collect.DATA_KINDS:
         raise ValueError(f"--context-data {cfg.data.context_data!r}: choose one of "
                          f"{', '.join(collect.DATA_KINDS)}")
+    if cfg.data.data_source not in ("npz", "minari"):
+        raise ValueError(f"--data-source {cfg.data.data_source!r}: choose npz or minari")
     if cfg.data.real_context not in REAL_CONTEXT:
         raise ValueError(f"--real-context {cfg.data.real_context!r}: choose one of "
                          f"{', '.join(REAL_CONTEXT)}")
@@ -1050,9 +1057,10 @@ def load_data(cfg: Shared, fam, device):
     encoder. Collects the datasets first when they are missing."""
     r = cfg.run
     try:
-        expert = collect.load_dataset(r.env, "expert", r.data_dir)
+        src = dict(source=cfg.data.data_source, minari_dir=cfg.data.minari_dir)
+        expert = collect.load_dataset(r.env, "expert", r.data_dir, **src)
         ctx_ds = expert if cfg.data.context_data == "expert" else \
-            collect.load_dataset(r.env, cfg.data.context_data, r.data_dir)
+            collect.load_dataset(r.env, cfg.data.context_data, r.data_dir, **src)
     except collect.DatasetError as e:
         if not str(e).startswith("no dataset file"):
             raise

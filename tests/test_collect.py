@@ -361,3 +361,52 @@ def test_conditioned_expert_trains_resumes_and_rebuilds_from_committed_experts(t
     # other settings do not match the committed experts
     other = dataclasses.replace(fresh, seed=1)
     assert collect.committed_experts(other) is None
+
+
+# ---------------------------------------------------------------------------------- Minari
+def random_point_robot_data(d, n_episodes=3):
+    """A small random-policy point_robot dataset in the npz format."""
+    fam = envs.get_family("point_robot")
+    _, trans = collect.rollout("point_robot", list(range(fam.n_tasks)),
+                               collect.random_policy(2, 0), n_episodes, 0, record=True)
+    arrays = {k: np.concatenate([t[k] for t in trans]) for k in collect.FIELDS}
+    collect.save_dataset(d, "point_robot", "expert", arrays,
+                         {"random_return": [-20.0] * 20, "checkpoint_returns": {"5": [-5.0] * 20},
+                          "preset": "test"})
+    return collect.load_dataset("point_robot", "expert", d)
+
+
+def test_minari_round_trip_gives_identical_arrays(tmp_path, monkeypatch):
+    minari = pytest.importorskip("minari", reason="minari[hdf5] is not installed")
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    ds = random_point_robot_data(tmp_path / "d")
+    ids = collect.export_minari("point_robot", "expert", tmp_path / "d")
+    assert ids[7] == "gentle/point_robot/task07/expert-v0" and len(ids) == 20
+    back = collect.load_dataset("point_robot", "expert", source="minari")
+    for k in collect.FIELDS:
+        assert back.arrays[k].dtype == ds.arrays[k].dtype
+        np.testing.assert_array_equal(back.arrays[k], ds.arrays[k], err_msg=k)
+    assert back.meta == ds.meta
+    m = minari.load_dataset(ids[7])
+    assert m.total_episodes == 3 and m.storage.metadata["ref_min_score"] == -20.0
+    ep = next(m.iterate_episodes())
+    assert ep.observations.shape == (21, 2) and ep.actions.shape == (20, 2)
+    env = m.recover_environment()  # the task's own env, from the stored spec
+    assert env.unwrapped.task == 7 or env.unwrapped.goal.tolist() == envs.get_family(
+        "point_robot").tasks[7]["goal"]
+    # gentle.py's data from Minari: the same tensors as from the npz
+    import gentle
+    packed = {}
+    for src in ("npz", "minari"):
+        cfg = gentle.resolve(gentle.make_config(data_dir=str(tmp_path / "d"), data_source=src))
+        packed[src] = gentle.load_data(cfg, envs.get_family("point_robot"), "cpu")["train"].packed
+    assert torch.equal(packed["npz"], packed["minari"])
+    # missing datasets: one clear error naming the exporter, never a collection
+    with pytest.raises(collect.DatasetError, match="export it with `python collect.py --env "
+                                                   "point_robot --export-minari`"):
+        collect.load_dataset("point_robot", "medium", source="minari")
+    cfg = gentle.resolve(gentle.make_config(data_dir=str(tmp_path / "none"), data_source="minari",
+                                            context_data="medium"))
+    with pytest.raises(collect.DatasetError, match="no Minari dataset"):
+        gentle.load_data(cfg, envs.get_family("point_robot"), "cpu")
+    assert not (tmp_path / "none").exists()

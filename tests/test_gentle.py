@@ -391,6 +391,7 @@ def test_official_probing_and_pool_run_and_resume(tiny_data, tmp_path, monkeypat
     (["--probing", "official", "--ratio", "2:3"], "--probing official --ratio 2:3"),
     (["--real-context", "buffer"], "--real-context 'buffer': choose one of dataset, pool"),
     (["--pool-init", "-5"], "--pool-init -5: must be positive"),
+    (["--data-source", "hdf5"], "--data-source 'hdf5': choose npz or minari"),
 ])
 def test_cli_errors(args, msg, tmp_path, capsys):
     """Every bad value ends at once (before any data is read or collected) in one line, exit 2."""
