@@ -9,10 +9,18 @@ follows the official pipeline (LAMDA-RL/GENTLE @ ba064e9):
     task (point_robot, cheetah_dir) or 50 (others). Table 4's `medium` / `mixed` data come from
     earlier checkpoints (see `make_datasets`).
 
-What is different here (docs/paper_code.md): all tasks train in ONE process as one batched
-SAC: every weight is [tasks, in, out] (`BatchedMLP`, batched matmuls), the envs step in lock-step
-(`envs.TaskVecEnv`) and one optimiser step updates every task. Each task's loss is averaged over
-its own batch and the task losses are summed, so every task follows exactly its own SAC gradient.
+What is different here (docs/paper_code.md): all tasks train in ONE process. Per-task experts
+(`--preset paper`, point_robot's CPU preset) are one batched SAC: every weight is [tasks, in,
+out] (`BatchedMLP`, batched matmuls), the envs step in lock-step (`envs.TaskVecEnv`) and one
+optimiser step updates every task; each task's loss is averaged over its own batch and the task
+losses are summed, so every task follows exactly its own SAC gradient. The MuJoCo CPU preset
+trains ONE task-conditioned expert (`SACConfig.conditioned`): the task's code
+(`envs.task_codes`) appended to the observation, one batch across all tasks per update.
+
+Experts survive a new machine: `--export-experts` copies the snapshots behind the datasets to
+`experts/<family>/`, and a later `python collect.py --env F` rolls those out instead of training
+(`build_datasets`). `--export-minari` writes the datasets as Minari datasets; `load_dataset(...,
+source="minari")` reads them back.
 
 Dataset format (one owner: `save_dataset` / `load_dataset`). `<data_dir>/<family>/<kind>.npz`,
 kind in {expert, medium, mixed}, all tasks (train and test) in one file, rows grouped by task then
@@ -28,7 +36,7 @@ episode, in time order:
 and a JSON sidecar `<kind>.json`: family, kind, dims, task parameters, split, seeds, the SAC
 config, which checkpoint(s) produced each task's data and every checkpoint's evaluation returns.
 
-Run: `python collect.py --env point_robot` (CPU preset, < 10 min here) or
+Run: `python collect.py --env point_robot` (CPU preset, ~10 min here) or
      `python collect.py --env cheetah_vel --preset paper --device cuda` (official settings).
      `python collect.py --bench` prints batched-vs-sequential SAC update rates.
 """
