@@ -764,7 +764,7 @@ def train_experts(cfg: CollectConfig) -> Path:
     venv = envs.TaskVecEnv(cfg.env, tasks, seed=cfg.seed)
     obs, _ = venv.reset()
     rng = np.random.default_rng(cfg.seed)
-    step, history = 0, {"step": [], "returns": []}
+    step, history = 0, {"step": [], "returns": [], "wall": []}  # wall: training seconds
     if ckpt_path.exists():
         ck = torch.load(ckpt_path, weights_only=False)
         if ck["key"] != key:
@@ -777,6 +777,7 @@ def train_experts(cfg: CollectConfig) -> Path:
         replay.load_state_dict(ck["replay"])
         venv.set_state(ck["venv"])
         obs, step, history = ck["obs"], ck["step"], ck["history"]
+        history.setdefault("wall", [])
         rng.bit_generator.state = ck["np_rng"]
         torch.set_rng_state(ck["torch_rng"])
         if ck.get("cuda_rng") is not None and torch.cuda.is_available():
@@ -799,6 +800,7 @@ def train_experts(cfg: CollectConfig) -> Path:
             "torch_rng": torch.get_rng_state(),
             "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None})
 
+    t0 = time.time() - (history["wall"][-1] if history["wall"] else 0.0)
     bar = tqdm(total=sac_cfg.steps, initial=step, desc=f"SAC {cfg.env} ({n} tasks)",
                unit="step", dynamic_ncols=True, file=sys.stdout, mininterval=2.0)
     info = {}
@@ -821,6 +823,7 @@ def train_experts(cfg: CollectConfig) -> Path:
                           sac_cfg.eval_episodes, cfg.seed + 100)[0].mean(1)
             history["step"].append(step)
             history["returns"].append(ret.tolist())
+            history["wall"].append(round(time.time() - t0, 1))
             torch_save(run / f"actor_step{step}.pt", agent.actor.state_dict())
             bar.set_postfix(ret=f"{ret.mean():.2f}", min=f"{ret.min():.2f}",
                             alpha=f"{agent.log_alpha.exp().mean().item():.3f}",
