@@ -262,7 +262,10 @@ def cell_key(env: str, algo: str, **fields) -> tuple:
 
 
 # config fields added after runs were recorded -> the behaviour of runs written before them
-LATER_FIELDS = {"bf16": False, "encoder_pretrain": 0}
+LATER_FIELDS = {"bf16": False, "encoder_pretrain": 0, "probing": "exact",
+                "real_context": "dataset"}
+# settings that matter only with --real-context pool
+POOL_FIELDS = ("pool_init", "pool_refill_tasks", "pool_refill")
 # opt-in switches at their defaults: among equally common settings, the one with more of these
 OPT_IN_DEFAULTS = {**LATER_FIELDS, "corro_negatives": "generative"}
 KEY_FIELDS = ("env", "algo", "objective", "relabel", "policy_relabel", "ratio", "n_train_tasks",
@@ -271,11 +274,11 @@ KEY_FIELDS = ("env", "algo", "objective", "relabel", "policy_relabel", "ratio", 
 # GENTLE's own settings (gentle.py's TAE, relabeling and dynamics groups): the baselines'
 # configs do not have them (those written before 2026-12-16 carry them at unused values).
 GENTLE_ONLY = ("objective", "recon_weight", "relabel", "policy_relabel", "relabel_action",
-               "ratio", "relabel_size", "relabel_frac", "ensemble", "dyn_lr", "dyn_batch",
-               "dyn_patience", "dyn_max_epochs")
+               "probing", "ratio", "relabel_size", "relabel_frac", "ensemble", "dyn_lr",
+               "dyn_batch", "dyn_patience", "dyn_max_epochs")
 # (data_dir is where the datasets lie, not which: final.json's `data` hash names those.)
-RUN_FIELDS = ("seed", "tag", "device", "out_dir", "data_dir", "threads", "bench", "quick",
-              "eval_every", "iterations", "steps_per_iter")
+RUN_FIELDS = ("seed", "tag", "device", "out_dir", "data_dir", "data_source", "minari_dir",
+              "threads", "bench", "quick", "eval_every", "iterations", "steps_per_iter")
 
 
 def run_cell_key(cfg: dict) -> tuple:
@@ -367,6 +370,8 @@ class Run:
         """Every result-changing field that is not part of the cell key (fields added to the
         configs later read as the value that older runs used)."""
         skip = KEY_FIELDS + RUN_FIELDS + (() if self.env_algo.endswith("/gentle") else GENTLE_ONLY)
+        if self.config.get("real_context", "dataset") != "pool":
+            skip += POOL_FIELDS
         return {**LATER_FIELDS, **{k: v for k, v in self.config.items() if k not in skip}}
 
 

@@ -331,3 +331,24 @@ def test_baseline_runs_from_before_the_config_split_pool_with_new_ones(tmp_path)
     reasons = {r.path.parts[2]: r.reason for r in runs}
     assert reasons["new"] is None and reasons["old"] is None
     assert "lr=0.001" in reasons["other"]  # a shared setting that differs still splits them
+
+
+def test_official_probing_and_pool_runs_stand_apart_and_old_configs_pool_with_new(tmp_path):
+    """Configs written before --probing / --real-context existed count with new default ones;
+    a run with either official switch is listed as differing; the pool's sizes matter only
+    with the pool on, and where the data came from (npz or Minari) not at all."""
+    new = resolved(seed=0)
+    old = {k: v for k, v in resolved(seed=1).items() if k not in (
+        "probing", "real_context", "pool_init", "pool_refill_tasks", "pool_refill",
+        "data_source", "minari_dir")}
+    write_run(tmp_path, new, 1.0, tag="new")
+    write_run(tmp_path, old, 2.0, tag="old")
+    write_run(tmp_path, {**resolved(seed=2), "data_source": "minari"}, 3.0, tag="minari")
+    write_run(tmp_path, resolved(seed=3, probing="official"), 4.0, tag="probing")
+    write_run(tmp_path, resolved(seed=4, real_context="pool"), 5.0, tag="pool")
+    runs = plots.load_runs(tmp_path)
+    plots.classify(runs, 200_000)
+    reasons = {r.path.parts[2]: r.reason for r in runs}
+    assert reasons["new"] is None and reasons["old"] is None and reasons["minari"] is None
+    assert "probing='official'" in reasons["probing"]
+    assert "real_context='pool'" in reasons["pool"] and "pool_init=200" in reasons["pool"]
