@@ -38,8 +38,9 @@ Rules (the same for every table and figure):
 
 Run: `python plots.py` (read results/, write results/tables and results/figures),
 `python plots.py --collect runs` (copy the small files of finished runs from runs/ into
-results/), `python plots.py --commands table1 [table3 table4 ratio tasks] [--seeds 8]`
-(one training command per run of the grid, for GNU parallel or a SLURM job array).
+results/), `python plots.py --commands table1 [table3 table4 ratio tasks] [--seeds 8] [--missing]`
+(one training command per run of the grid, for GNU parallel or a SLURM job array; --missing:
+only the runs that do not count yet under --root).
 """
 
 from __future__ import annotations
@@ -74,6 +75,7 @@ class PlotConfig:
     seeds: str = "8"                # --commands: N (seeds 0..N-1) or a list such as 0-3,7
     envs: str = ""                  # --commands: comma list of families ("": the grid's own)
     run_args: str = ""              # --commands: appended to every command, e.g. --device cuda
+    missing: bool = False           # --commands: only runs not yet counted in root
     collect: str = ""               # copy finished runs' small files from here into root
 
 
@@ -94,6 +96,8 @@ def parse_args(argv=None) -> PlotConfig:
     p.add_argument("--seeds", default=d.seeds, help="N (seeds 0..N-1) or a list like 0-3,7")
     p.add_argument("--envs", default=d.envs, help="comma list of families for --commands")
     p.add_argument("--run-args", default=d.run_args, help="appended to every printed command")
+    p.add_argument("--missing", action="store_true",
+                   help="--commands: only the runs that do not count yet in --root")
     p.add_argument("--collect", default=d.collect, metavar="SRC",
                    help="copy config/metrics/final/z_test of finished runs from SRC into --root")
     cfg = PlotConfig(**{k.replace("-", "_"): v for k, v in vars(p.parse_args(argv)).items()})
@@ -107,6 +111,10 @@ def parse_args(argv=None) -> PlotConfig:
     unknown = [e for e in filter(None, cfg.envs.split(",")) if e not in FAMILIES]
     if unknown:
         p.error(f"--envs {','.join(unknown)}: unknown family; choose from {', '.join(FAMILIES)}")
+    if cfg.missing and not cfg.commands:
+        p.error("--missing goes with --commands GRID")
+    if cfg.missing and not Path(cfg.root).is_dir():
+        p.error(f"--root {cfg.root}: no such folder (--missing compares with its runs)")
     if not cfg.commands:
         if cfg.collect and not Path(cfg.collect).is_dir():
             p.error(f"--collect {cfg.collect}: no such folder")
@@ -819,9 +827,11 @@ def fig_tasks(cells, env: str, path: Path, written: list):
 # ---------------------------------------------------------------------------------------------
 # --commands and --collect
 # ---------------------------------------------------------------------------------------------
-def grid_commands(names: list, seeds: list, envs_: list | None, run_args: str = "") -> list:
+def grid_commands(names: list, seeds: list, envs_: list | None, run_args: str = "",
+                  done: dict | None = None) -> list:
     """One command per run, in order family -> variant -> seed; a run several grids share
-    appears once."""
+    appears once. `done` (cell key -> counted runs, from `classify`): leave out the runs that
+    already count (--missing)."""
     lines = []
     for name in (list(GRIDS) if "all" in names else names):
         fams, variants_of = GRIDS[name]
@@ -831,8 +841,10 @@ def grid_commands(names: list, seeds: list, envs_: list | None, run_args: str = 
                                  f"{len(envs.FAMILIES[env].train_ids)} training tasks "
                                  f"(the ablation needs {max(TASK_COUNTS)})")
             for v in variants_of(env):
+                have = {r.seed for r in (done or {}).get(v.key(env), [])}
                 for s in seeds:
-                    lines.append(v.command(env, s) + (f" {run_args}" if run_args else ""))
+                    if s not in have:
+                        lines.append(v.command(env, s) + (f" {run_args}" if run_args else ""))
     return list(dict.fromkeys(lines))
 
 
@@ -915,9 +927,14 @@ def make_all(cfg: PlotConfig) -> dict:
 def main(argv=None) -> int:
     cfg = parse_args(argv)
     if cfg.commands:
+        if argv is None:  # a pipe closed early (`| head`) ends the listing quietly
+            import signal
+            signal.signal(signal.SIGPIPE, signal.SIG_DFL)
+        done = classify(load_runs(Path(cfg.root)), cfg.steps) if cfg.missing else None
         try:
             lines = grid_commands(cfg.commands, parse_seeds(cfg.seeds),
-                                  [e for e in cfg.envs.split(",") if e] or None, cfg.run_args)
+                                  [e for e in cfg.envs.split(",") if e] or None, cfg.run_args,
+                                  done)
         except ValueError as e:
             print(f"plots.py: error: {e}", file=sys.stderr)
             return 2

@@ -244,6 +244,19 @@ def test_commands_print_one_line_per_run_and_make_the_intended_cell(capsys, grid
     assert got == want
 
 
+def test_missing_prints_only_the_runs_that_do_not_count_yet(made, capsys):
+    """--missing: a counted run (point_robot GENTLE seeds 0-2, FOCAL 0-1) drops out; an
+    unfinished, differing or duplicate one does not make its seed count."""
+    root = made[0]
+    plots.main(["--root", str(root), "--commands", "table1", "--seeds", "5",
+                "--envs", "point_robot", "--missing"])
+    got = {(parsed(line)[0].get("algo", "gentle"), parsed(line)[0]["seed"])
+           for line in capsys.readouterr().out.splitlines()}
+    want = {(a, s) for a in plots.METHODS for s in range(5)} - {
+        ("gentle", 0), ("gentle", 1), ("gentle", 2), ("focal", 0), ("focal", 1)}
+    assert got == want  # seed 4 (unfinished) and 5/6 (other settings) stay missing
+
+
 def parsed(line: str):
     """A printed command, parsed by its training script's own CLI -> (flat config, argv)."""
     argv = shlex.split(line)
