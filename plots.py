@@ -4,8 +4,8 @@ Reads only what gentle.py and baselines.py write, `<root>/<env>/<algo>/<tag>/see
 {config.json, metrics.csv, final.json, z_test.npz} (ckpt.pt is never read), and writes
 
     paper                                         here (under --out, default: --root)
-    Table 1   given-context and one-shot, all     tables/table1.md
-              families, FOCAL/CORRO/BOReL/GENTLE
+    Table 1   given-context and one-shot, all     tables/table1.md, tables/table1_ci.md
+              families, FOCAL/CORRO/BOReL/GENTLE  (bootstrap intervals)
     Table 3   GENTLE variants, one-shot           tables/table3.md
     Table 4   context data expert/medium/mixed    tables/table4.md
     Fig. t-SNE (Sec. 5.3)  z from online context  figures/tsne_<env>.png
@@ -236,6 +236,7 @@ SPLITS = ("train", "test")
 PROTOCOLS = ("given_context", "one_shot")
 PROTOCOL_NAMES = {"given_context": "given-context", "one_shot": "one-shot"}
 MISSING = "missing"
+BOOT_REPS = 2000  # bootstrap replicates of tables/table1_ci.md
 
 
 def family_defaults(env: str) -> dict:
@@ -480,6 +481,29 @@ def cell_text(runs: list[Run], metric: str) -> str:
     return f"{m:.2f} ± {s:.2f} (n={len(values)})" if len(values) > 1 else f"{m:.2f} (n=1)"
 
 
+def stratified_bootstrap(per_task: np.ndarray, reps: int = BOOT_REPS, level: float = 0.95,
+                         seed: int = 0) -> tuple[float, float]:
+    """Percentile interval of the mean over seeds and tasks of per_task [seeds, tasks]: each
+    replicate resamples the seeds with replacement, independently within every task (tasks
+    are the strata, as rliable's StratifiedBootstrap)."""
+    n, k = per_task.shape
+    idx = np.random.default_rng(seed).integers(0, n, size=(reps, n, k))
+    boot = per_task[idx, np.arange(k)].mean((1, 2))
+    lo, hi = np.quantile(boot, [(1 - level) / 2, (1 + level) / 2])
+    return float(lo), float(hi)
+
+
+def ci_text(runs: list[Run], metric: str) -> str:
+    if not runs:
+        return MISSING
+    per_task = np.array([r.final["per_task"][metric] for r in runs], dtype=float)
+    m = per_task.mean()
+    if len(runs) == 1:
+        return f"{m:.2f} (n=1)"
+    lo, hi = stratified_bootstrap(per_task)
+    return f"{m:.2f} [{lo:.2f}, {hi:.2f}] (n={len(runs)})"
+
+
 def paper_text(ms: tuple | None) -> str:
     return "n/a" if ms is None else f"{ms[0]:.2f} ± {ms[1]:.2f}"
 
@@ -492,9 +516,10 @@ def md_table(header: list, rows: list) -> str:
     return "\n".join(lines + ["| " + " | ".join(map(str, r)) + " |" for r in rows])
 
 
-def caption(steps: int, paper: str) -> str:
-    return (f"Return of the last checkpoint (final.json): mean ± sample standard deviation "
-            f"(ddof=1) over seeds, n = number of seeds. Counted: finished runs of exactly "
+def caption(steps: int, paper: str,
+            stat: str = "mean ± sample standard deviation (ddof=1) over seeds") -> str:
+    return (f"Return of the last checkpoint (final.json): {stat}, n = number of seeds. "
+            f"Counted: finished runs of exactly "
             f"{steps} gradient steps, one per seed, with the settings shared by the other runs "
             f"of their family and algorithm (tables/runs.md); `{MISSING}` = no such run. "
             f"\"paper\" = {paper} (8 seeds; n/a: not reported there).")
@@ -513,10 +538,18 @@ def split_rows(envs_: list):
     return [(e, s) for s in SPLITS for e in envs_ if s == "train" or has_test_split(e)]
 
 
-def table1(cells, runs, steps) -> str:
-    out = ["# Table 1: FOCAL, CORRO, BOReL and GENTLE on all families", "",
-           caption(steps, "the paper's Table 1") + " Cheetah-Dir has no separate test tasks "
-           "(train = test = {0, 1}), so it has a train row only, as in the paper."]
+def table1(cells, runs, steps, ci: bool = False) -> str:
+    """Table 1; `ci`: each cell the mean with a 95 % stratified-bootstrap interval over the
+    seeds' per-task returns (tables/table1_ci.md) instead of mean ± std."""
+    cell = ci_text if ci else cell_text
+    stat = (f"mean over seeds and tasks [95 % percentile interval of a stratified bootstrap, "
+            f"{BOOT_REPS} replicates: per task, the seeds' returns (final.json's per_task) "
+            f"resampled with replacement; with 2-3 seeds it understates the spread more seeds "
+            f"would show]") if ci else "mean ± sample standard deviation (ddof=1) over seeds"
+    out = ["# Table 1: FOCAL, CORRO, BOReL and GENTLE on all families" +
+           (", bootstrap intervals" if ci else ""), "",
+           caption(steps, "the paper's Table 1", stat) + " Cheetah-Dir has no separate test "
+           "tasks (train = test = {0, 1}), so it has a train row only, as in the paper."]
     keys = set()
     for protocol in PROTOCOLS:
         header = ["Environment", "Task set"]
@@ -528,7 +561,7 @@ def table1(cells, runs, steps) -> str:
             for a in METHODS:
                 key = V(a).key(env)
                 keys.add(key)
-                row += [cell_text(cells.get(key, []), f"{protocol}_{split}"),
+                row += [cell(cells.get(key, []), f"{protocol}_{split}"),
                         paper_text(paper_value(PAPER_TABLE1[protocol, split],
                                                PAPER_TABLE1_COLUMNS, env, a))]
             rows.append(row)
@@ -881,6 +914,7 @@ def make_all(cfg: PlotConfig) -> dict:
     cells = classify(runs, cfg.steps)
     tables = {
         "table1": table1(cells, runs, cfg.steps),
+        "table1_ci": table1(cells, runs, cfg.steps, ci=True),
         "table3": table3(cells, runs, cfg.steps),
         "table4": table4(cells, runs, cfg.steps),
         "ratio": ablation_table(cells, runs, cfg.steps, "ratio", "K1:K2 sampling ratio, GENTLE",

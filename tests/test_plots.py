@@ -40,7 +40,9 @@ def write_run(root, cfg: dict, value: float | None, tag="t", z_tasks=0):
                         "grad_steps": int(total * frac), "critic_loss": 0.1,
                         **{k: v * frac for k, v in vals.items()}})
     if value is not None:
-        (d / "final.json").write_text(json.dumps({**vals, "per_task": {}, "grad_steps": total,
+        per_task = {k: [v - 1.0, v + 1.0] * 5 for k, v in vals.items()}  # 10 tasks, mean v
+        (d / "final.json").write_text(json.dumps({**vals, "per_task": per_task,
+                                                  "grad_steps": total,
                                                   "iteration": cfg["iterations"],
                                                   "env": cfg["env"], "algo": algo,
                                                   "seed": cfg["seed"], "tag": tag}))
@@ -118,6 +120,25 @@ def test_table1_cell_is_mean_and_sample_std_over_counted_seeds(made):
     assert r[8] == f"{os_test.mean():.2f} ± {os_test.std(ddof=1):.2f} (n=3)"
     assert r[2] == f"{18.0:.2f} ± {np.std([13, 23], ddof=1):.2f} (n=2)"  # FOCAL: 10+3, 20+3
     assert "ddof=1" in t["table1"]
+
+
+def test_stratified_bootstrap_resamples_seeds_within_tasks():
+    same = np.tile(np.arange(10.0), (3, 1))          # 3 seeds that agree on every task
+    assert plots.stratified_bootstrap(same) == (4.5, 4.5)
+    rng = np.random.default_rng(0)
+    few, many = rng.normal(size=(2, 10)), rng.normal(size=(40, 10))
+    lo, hi = plots.stratified_bootstrap(many)
+    assert lo < many.mean() < hi
+    assert hi - lo < np.subtract(*plots.stratified_bootstrap(few)[::-1])  # more seeds: tighter
+
+
+def test_table1_ci_cells(made):
+    _, _, t = made
+    gc = row(t["table1_ci"].split("## One-shot")[0], "Point-Robot", "Train")
+    lo, hi = plots.stratified_bootstrap(np.array([[v - 1, v + 1] * 5 for v in GC]))
+    assert gc[8] == f"{np.mean(GC):.2f} [{lo:.2f}, {hi:.2f}] (n=3)" and gc[9] == "-6.46 ± 1.57"
+    assert row(t["table1_ci"], "Point-Robot", "Train")[4] == plots.MISSING
+    assert "stratified bootstrap" in t["table1_ci"]
 
 
 def test_missing_cells_are_marked_and_paper_numbers_stand_beside(made):
