@@ -655,8 +655,8 @@ def _load_minari(minari, fam: envs.Family, kind: str) -> Dataset:
     missing = [minari_id(family, t, kind) for t in range(fam.n_tasks)
                if minari_id(family, t, kind) not in local]
     if missing:
-        raise DatasetError(f"no Minari dataset {missing[0]} (and {len(missing) - 1} more "
-                           f"missing) under {os.environ.get('MINARI_DATASETS_PATH', '~/.minari/datasets')}; export it "
+        more = f" (and {len(missing) - 1} more)" if len(missing) > 1 else ""
+        raise DatasetError(f"no Minari dataset {missing[0]}{more} under {os.environ.get('MINARI_DATASETS_PATH', '~/.minari/datasets')}; export it "
                            f"with `python collect.py --env {family} --export-minari`")
     parts, meta = [], None
     for t in range(fam.n_tasks):
@@ -742,7 +742,13 @@ def check_config(cfg: CollectConfig):
 
 
 def _run_key(cfg: CollectConfig, sac: SACConfig) -> dict:
-    return {"env": cfg.env, "seed": cfg.seed, "sac": dataclasses.asdict(sac)}
+    """What a SAC run and its datasets are keyed by. The conditioned expert's fields appear only
+    when it is on, so per-task runs and datasets written before they existed keep their key."""
+    fields = dataclasses.asdict(sac)
+    if not sac.conditioned:
+        for k in ("conditioned", "task_code", "updates_per_round"):
+            del fields[k]
+    return {"env": cfg.env, "seed": cfg.seed, "sac": fields}
 
 
 def train_experts(cfg: CollectConfig) -> Path:
@@ -764,7 +770,9 @@ def train_experts(cfg: CollectConfig) -> Path:
     venv = envs.TaskVecEnv(cfg.env, tasks, seed=cfg.seed)
     obs, _ = venv.reset()
     rng = np.random.default_rng(cfg.seed)
-    step, history = 0, {"step": [], "returns": [], "wall": []}  # wall: training seconds
+    # wall: seconds since the run started at each evaluation (evaluations included; a resumed
+    # run continues from its last evaluation's value)
+    step, history = 0, {"step": [], "returns": [], "wall": []}
     if ckpt_path.exists():
         ck = torch.load(ckpt_path, weights_only=False)
         if ck["key"] != key:

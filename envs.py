@@ -494,7 +494,8 @@ def make_env(family: str, task: int = 0, **kwargs) -> gym.Env:
 
 for _f in FAMILIES.values():
     if _f.gym_id not in gym.registry:
-        # a string entry point: gymnasium can then serialise the spec (Minari stores it)
+        # a string entry point: gymnasium can then serialise the spec (Minari stores it);
+        # gymnasium.make imports `envs` for it, so the repository must be on the path
         gym.register(id=_f.gym_id, entry_point=f"envs:{_f.env_cls.__name__}",
                      max_episode_steps=_f.max_steps)
 

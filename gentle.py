@@ -389,7 +389,9 @@ class ContextPool:
 
     def refill(self):
         tasks = torch.randint(len(self.size), (self.refill_tasks,), device=self.size.device)
-        self.idx[tasks, :self.refill_n] = self.data.index(tasks, self.refill_n)
+        fresh = self.data.index(tasks, self.refill_n)
+        for k, t in enumerate(tasks.tolist()):  # in order: a task drawn twice keeps its last
+            self.idx[t, :self.refill_n] = fresh[k]  # draw on every device
         self.size[tasks] = self.refill_n
 
     def sample(self, rows: torch.Tensor, size: int) -> dict:
@@ -1140,7 +1142,8 @@ def train(cfg: Shared, make=None, resolve_fn=None) -> dict:
         ck = torch.load(ckpt_path, map_location=device, weights_only=False)
         # a field the checkpoint lacks (added later) counts at its default, resolved here
         added = {k: v for k, v in bk.flat(type(cfg)()).items() if k not in ck["config"]}
-        differ = bk.config_mismatch(ck["config"], resolved, RESUME_FREE,
+        free = RESUME_FREE + (() if pool else ("pool_init", "pool_refill_tasks", "pool_refill"))
+        differ = bk.config_mismatch(ck["config"], resolved, free,
                                     bk.flat((resolve_fn or resolve)(bk.replace(cfg, **added))))
         if differ:
             raise bk.UserError(f"{ckpt_path} was written with another configuration ("

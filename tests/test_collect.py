@@ -410,3 +410,16 @@ def test_minari_round_trip_gives_identical_arrays(tmp_path, monkeypatch):
     with pytest.raises(collect.DatasetError, match="no Minari dataset"):
         gentle.load_data(cfg, envs.get_family("point_robot"), "cpu")
     assert not (tmp_path / "none").exists()
+
+
+def test_run_key_of_per_task_experts_is_the_one_written_before_the_conditioned_expert():
+    """Datasets and SAC checkpoints key on the settings: per-task runs keep the key they had
+    before the conditioned expert's fields existed (so they still resume and are reused)."""
+    cfg = collect.CollectConfig(env="point_robot")
+    key = collect._run_key(cfg, collect.resolved_sac(cfg))
+    assert not {"conditioned", "task_code", "updates_per_round"} & set(key["sac"])
+    cv = collect.CollectConfig(env="cheetah_vel")
+    assert collect._run_key(cv, collect.resolved_sac(cv))["sac"]["conditioned"] is True
+    other = collect.CollectConfig(env="cheetah_vel", sac="task_code=onehot")
+    assert collect._run_key(other, collect.resolved_sac(other)) != \
+        collect._run_key(cv, collect.resolved_sac(cv))
