@@ -5,6 +5,7 @@ folder, stopped after `--minutes`; its checkpoint's history gives (training seco
 mean evaluation return) at every evaluation.
 
     python bench/expert_curves.py [--env cheetah_vel] [--minutes 20] [--threads 2]
+                                  [--runs conditioned,per_task,onehot]
 """
 import argparse
 import subprocess
@@ -19,11 +20,13 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 import collect  # noqa: E402
 
-RUNS = {  # name -> collect.py arguments
-    "conditioned (CPU preset)": ["--preset", "cpu"],
-    "per-task (paper preset at 2x256, batch 256)": [
+RUNS = {  # name -> (what it is, collect.py arguments)
+    "conditioned": ("conditioned expert, CPU preset (task parameters)", ["--preset", "cpu"]),
+    "per_task": ("per-task experts, paper preset at 2x256, batch 256 per task", [
         "--preset", "paper", "--sac", "hidden=256,batch=256,lr=3e-4,seed_steps=2000,"
-                                      "capacity=200000,eval_every=1000"],
+                                      "capacity=200000,eval_every=1000"]),
+    "onehot": ("conditioned expert, CPU preset, one-hot task id",
+               ["--preset", "cpu", "--sac", "task_code=onehot"]),
 }
 
 
@@ -44,11 +47,14 @@ if __name__ == "__main__":
     p.add_argument("--env", default="cheetah_vel")
     p.add_argument("--minutes", type=float, default=20.0)
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--runs", default="conditioned,per_task", help=f"of {', '.join(RUNS)}")
     a = p.parse_args()
-    for name, args in RUNS.items():
+    for run in a.runs.split(","):
+        name, args = RUNS[run]
         with tempfile.TemporaryDirectory() as d:
             h = curve(a.env, args, 60 * a.minutes, a.threads, Path(d))
         print(f"{a.env}, {name}: {h['updates']} updates in the checkpointed "
               f"{h['step_at_ckpt']} rounds; random policy {np.mean(h['random']):.1f}")
         for s, r, w in zip(h["step"], h["returns"], h.get("wall", [])):
-            print(f"  {w:7.0f} s  round {s:7d}  return {np.mean(r):8.1f} (min {np.min(r):.1f})")
+            print(f"  {w:7.0f} s  round {s:7d}  return {np.mean(r):8.1f} (min {np.min(r):.1f})",
+                  flush=True)
