@@ -114,7 +114,7 @@ CPU_PRESETS: dict[str, dict] = {
     **{name: dict(hidden=256, batch=512, lr=3e-4, steps=steps, seed_steps=2000,
                   capacity=steps, eval_every=10_000, eval_episodes=1, conditioned=True,
                   task_code="params", updates_per_round=1)
-       for name, steps in (("cheetah_vel", 200_000), ("cheetah_dir", 200_000),
+       for name, steps in (("cheetah_vel", 60_000), ("cheetah_dir", 200_000),
                            ("ant_dir", 300_000), ("hopper_params", 300_000),
                            ("walker_params", 300_000))},
 }
