@@ -69,6 +69,7 @@ import envs
 from bookkeeping import atomic_write, save_json, set_seed, torch_save
 
 DATA_KINDS = ("expert", "medium", "mixed")
+DATA_SOURCES = ("npz", "minari")  # where load_dataset reads from
 MIXED_SNAPSHOTS = 5  # a mixed dataset's snapshots, evenly along training (20 %, ..., 100 %)
 FORMAT_VERSION = 1
 

@@ -287,8 +287,9 @@ def resolve_shared(cfg: Shared, quick: dict) -> Shared:
     if cfg.data.context_data not in collect.DATA_KINDS:
         raise ValueError(f"--context-data {cfg.data.context_data!r}: choose one of "
                          f"{', '.join(collect.DATA_KINDS)}")
-    if cfg.data.data_source not in ("npz", "minari"):
-        raise ValueError(f"--data-source {cfg.data.data_source!r}: choose npz or minari")
+    if cfg.data.data_source not in collect.DATA_SOURCES:
+        raise ValueError(f"--data-source {cfg.data.data_source!r}: choose "
+                         f"{' or '.join(collect.DATA_SOURCES)}")
     if cfg.data.real_context not in REAL_CONTEXT:
         raise ValueError(f"--real-context {cfg.data.real_context!r}: choose one of "
                          f"{', '.join(REAL_CONTEXT)}")
@@ -922,7 +923,8 @@ def meta_train(agent: Agent, data: dict, dyn: Dynamics | None, cfg: Shared, star
         for _ in range(sch.steps_per_iter):                              # line 4
             rows = meta_batch_rows(sch.meta_batch, T, device)            # the meta-batch's tasks
             rl = data["train"].sample(rows, sch.batch)                   # line 10: RL batches
-            ctx = sample_context(pool or data["ctx"], relabeled, rows, sch.context, frac)  # l. 6
+            real = data["ctx"] if pool is None else pool
+            ctx = sample_context(real, relabeled, rows, sch.context, frac)  # line 6
             info = agent.update(rl, ctx, rows)                           # lines 7, 9-11
         after_iteration(it + 1, info)
 
