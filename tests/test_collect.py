@@ -363,6 +363,44 @@ def test_conditioned_expert_trains_resumes_and_rebuilds_from_committed_experts(t
     assert collect.committed_experts(other) is None
 
 
+COMMITTED = sorted(p.parent.name for p in collect.EXPERTS_DIR.glob("*/manifest.json"))
+
+
+@pytest.mark.parametrize("family", COMMITTED)
+def test_committed_experts_match_the_preset_and_rebuild_their_returns(family):
+    """The committed experts of each family are the ones `python collect.py --env F` uses (the
+    manifest's key is the preset's), and rolling them out again gives the recorded per-task
+    returns of the expert data, statistically: new episodes (another seed) on this machine,
+    whose MuJoCo floats may differ from the machine that recorded them."""
+    cfg = collect.CollectConfig(env=family)
+    d = collect.committed_experts(cfg)
+    assert d == collect.EXPERTS_DIR / family, "committed experts do not match the CPU preset"
+    manifest = json.loads((d / collect.MANIFEST).read_text())
+    fam, sac_cfg = envs.get_family(family), collect.resolved_sac(cfg)
+    history = collect.load_history(d)
+    n_eps = 8
+    actor, codes = collect._actor_from(d, fam, sac_cfg, [history["step"][-1]] * fam.n_tasks,
+                                       "cpu")
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(12345)
+        ret, _ = collect.rollout(family, list(range(fam.n_tasks)),
+                                 lambda o: collect.actor_act(actor, o, True, "cpu", codes),
+                                 n_eps, 12345)
+    recorded = np.array(manifest["dataset_return"]["expert"])      # mean of the stored episodes
+    n_rec = fam.defaults.n_trajectories
+    # episode-to-episode spread per task, at least the median task's (8 episodes estimate a
+    # spread loosely; a task's can come out near zero by chance)
+    s = ret.std(1, ddof=1)
+    spread = np.maximum(s, np.median(s))
+    se = spread * np.sqrt(1 / n_eps + 1 / n_rec)                      # s.e. of each difference
+    diff = ret.mean(1) - recorded
+    # thresholds: over 100 seeds (point_robot) and 15 (cheetah_vel) of the right experts the
+    # largest values seen were 3.1 and 6.3; on cheetah_vel a reversed task code gives 345 and
+    # 406, the snapshot one evaluation before the final one 14 and 26
+    assert abs(diff.mean()) <= 5 * np.sqrt((se ** 2).sum()) / fam.n_tasks, (diff, se)
+    assert (np.abs(diff) <= 8 * se).all(), (diff, se)               # no task far off
+
+
 # ---------------------------------------------------------------------------------- Minari
 def random_point_robot_data(d, n_episodes=3):
     """A small random-policy point_robot dataset in the npz format."""
