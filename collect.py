@@ -146,6 +146,7 @@ class CollectConfig:
     use_experts: bool = True        # roll out experts/<env>/ when it matches these settings
     export_experts: bool = False    # copy the snapshots behind the datasets to experts/<env>/
     experts_dir: str = ""           # committed experts ("": the repository's experts/)
+    continue_experts: bool = False  # train on from experts/<env>/ (fresh replay) up to --steps
     export_minari: bool = False     # write the --kinds datasets as Minari datasets and exit
     minari_dir: str = ""            # Minari's datasets folder ("": MINARI_DATASETS_PATH or ~/.minari/datasets)
     threads: int = 0                # torch CPU threads (0: torch default)
@@ -327,16 +328,22 @@ class SAC:
                 "critic_opt": self.critic_opt.state_dict(),
                 "alpha_opt": self.alpha_opt.state_dict(), "updates": self.updates}
 
-    def load_state_dict(self, sd: dict):
+    NETWORKS = ("actor", "critic", "critic_target", "log_alpha", "updates")
+
+    def load_networks(self, sd: dict):
+        """The networks, temperature and update count of `state_dict()` (optimisers untouched)."""
         self.actor.load_state_dict(sd["actor"])
         self.critic.load_state_dict(sd["critic"])
         self.critic_target.load_state_dict(sd["critic_target"])
         with torch.no_grad():
             self.log_alpha.copy_(sd["log_alpha"])
+        self.updates = sd["updates"]
+
+    def load_state_dict(self, sd: dict):
+        self.load_networks(sd)
         self.actor_opt.load_state_dict(sd["actor_opt"])
         self.critic_opt.load_state_dict(sd["critic_opt"])
         self.alpha_opt.load_state_dict(sd["alpha_opt"])
-        self.updates = sd["updates"]
 
 
 def make_sac(fam: envs.Family, cfg: SACConfig, device) -> SAC:
@@ -792,6 +799,14 @@ def train_experts(cfg: CollectConfig) -> Path:
         if ck.get("cuda_rng") is not None and torch.cuda.is_available():
             torch.cuda.set_rng_state_all(ck["cuda_rng"])
         print(f"[collect] resuming {cfg.env} SAC from step {step} ({ckpt_path})")
+    elif cfg.continue_experts:
+        step, history = continue_from_experts(cfg, agent, key, run)
+        set_seed(cfg.seed + step)  # fresh streams: the continued run does not replay the first
+        rng = np.random.default_rng(cfg.seed + step)
+        venv = envs.TaskVecEnv(cfg.env, tasks, seed=cfg.seed + step)
+        obs, _ = venv.reset()
+        print(f"[collect] continuing {cfg.env} SAC from the committed experts at round {step} "
+              f"(fresh replay: {sac_cfg.seed_steps} rounds of the expert's actions first)")
     else:
         rand = rollout(cfg.env, tasks, random_policy(fam.act_dim, cfg.seed + 100),
                        sac_cfg.eval_episodes, cfg.seed + 100)[0].mean(1)
@@ -810,11 +825,15 @@ def train_experts(cfg: CollectConfig) -> Path:
             "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None})
 
     t0 = time.time() - (history["wall"][-1] if history["wall"] else 0.0)
+    # updates start after `seed_steps` rounds: of random actions in a new run, of the policy's
+    # own actions after a continuation (its replay starts empty)
+    learn_after = (history["continued"][-1]["round"] if "continued" in history else 0) \
+        + sac_cfg.seed_steps
     bar = tqdm(total=sac_cfg.steps, initial=step, desc=f"SAC {cfg.env} ({n} tasks)",
                unit="step", dynamic_ncols=True, file=sys.stdout, mininterval=2.0)
     info = {}
     while step < sac_cfg.steps:
-        if step < sac_cfg.seed_steps:
+        if step < sac_cfg.seed_steps and "continued" not in history:
             act = rng.uniform(-1.0, 1.0, (n, fam.act_dim))
         else:
             act = agent.act(obs, sample=True)
@@ -824,7 +843,7 @@ def train_experts(cfg: CollectConfig) -> Path:
                    not_done=1.0 - term.astype(np.float32))
         obs = next_obs
         step += 1
-        if step > sac_cfg.seed_steps:
+        if step > learn_after:
             for _ in range(sac_cfg.updates_per_round if sac_cfg.conditioned else 1):
                 info = agent.update(**agent.batch(replay))
         if step % sac_cfg.eval_every == 0 or step == sac_cfg.steps:
@@ -978,6 +997,50 @@ def committed_experts(cfg: CollectConfig) -> Path | None:
     return d if manifest.get("key") == _run_key(cfg, resolved_sac(cfg)) else None
 
 
+NETWORKS = "agent.pt"  # the final actor, critics, target critics and temperature (no optimiser)
+RESIZABLE = ("steps", "capacity", "seed_steps", "eval_every")  # what --steps may rescale
+
+
+def continue_from_experts(cfg: CollectConfig, agent: SAC, key: dict, run: Path):
+    """Load the committed experts' final networks into `agent` to train on (fresh Adam state,
+    empty replay) and return (round, history). The history keeps the evaluations whose actor
+    snapshots were committed (copied into `run`, so medium / mixed can still pick them) and
+    records each continuation (its round and the settings trained before it) under
+    "continued"."""
+    d = experts_dir(cfg)
+    try:
+        manifest = json.loads((d / MANIFEST).read_text())
+    except (OSError, ValueError):
+        raise bk.UserError(f"--continue-experts: no committed experts in {d}; train with "
+                           f"python collect.py --env {cfg.env} --export-experts") from None
+    if not (d / NETWORKS).exists():
+        raise bk.UserError(f"--continue-experts: {d} holds actor snapshots only (no {NETWORKS})"
+                           f"; export them again from their run with --export-experts")
+    old = manifest["key"]
+    differ = sorted(k for k in set(old["sac"]) | set(key["sac"])
+                    if k not in RESIZABLE and old["sac"].get(k) != key["sac"].get(k))
+    differ += [k for k in ("env", "seed") if old[k] != key[k]]
+    if differ:
+        raise bk.UserError(f"--continue-experts: {d} was trained with other settings ("
+                           + ", ".join(f"{k}: {old['sac'].get(k, old.get(k))} there, "
+                                       f"{key['sac'].get(k, key.get(k))} here" for k in differ)
+                           + f"); only {', '.join(RESIZABLE)} may change")
+    h = manifest["history"]
+    at = h["step"][-1]
+    if key["sac"]["steps"] <= at:
+        raise bk.UserError(f"--continue-experts: the experts in {d} are at round {at}; ask for "
+                           f"more with --steps (e.g. --steps {2 * at})")
+    keep = [i for i, s in enumerate(h["step"]) if s in manifest["snapshots"]]
+    history = {**h, **{k: [h[k][i] for i in keep] for k in ("step", "returns", "wall")
+                        if k in h}}
+    history["continued"] = h.get("continued", []) + [{"round": at, "key": old}]
+    run.mkdir(parents=True, exist_ok=True)
+    for s in manifest["snapshots"]:
+        (run / f"actor_step{s}.pt").write_bytes((d / f"actor_step{s}.pt").read_bytes())
+    agent.load_networks(torch.load(d / NETWORKS, map_location=agent.device))
+    return at, history
+
+
 def export_experts(cfg: CollectConfig, run: Path) -> Path:
     """Copy the actor snapshots that expert, medium and mixed use to experts/<family>/, with a
     manifest: the run's settings, its evaluation history, and each dataset's per-task return
@@ -990,6 +1053,8 @@ def export_experts(cfg: CollectConfig, run: Path) -> Path:
         old.unlink()
     for s in steps:
         (d / f"actor_step{s}.pt").write_bytes((run / f"actor_step{s}.pt").read_bytes())
+    ck = torch.load(run / "ckpt.pt", weights_only=False)["agent"]
+    torch_save(d / NETWORKS, {k: ck[k] for k in SAC.NETWORKS})
     returns = {}
     for kind in DATA_KINDS:
         side = dataset_paths(cfg.data_dir, cfg.env, kind)[1]
@@ -1004,7 +1069,7 @@ def export_experts(cfg: CollectConfig, run: Path) -> Path:
 def build_datasets(cfg: CollectConfig) -> list[Path]:
     """The family's datasets: rolled out from the committed experts when they match these
     settings (minutes), else from newly trained ones (hours)."""
-    src = committed_experts(cfg) if cfg.use_experts else None
+    src = committed_experts(cfg) if cfg.use_experts and not cfg.continue_experts else None
     if src is not None:
         print(f"[collect] {cfg.env}: rolling out the committed experts in {src}")
     else:

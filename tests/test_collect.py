@@ -1,5 +1,6 @@
 """collect.py: batched SAC, resumable expert training, dataset format and loader errors."""
 
+import copy
 import dataclasses
 import json
 import subprocess
@@ -361,6 +362,54 @@ def test_conditioned_expert_trains_resumes_and_rebuilds_from_committed_experts(t
     # other settings do not match the committed experts
     other = dataclasses.replace(fresh, seed=1)
     assert collect.committed_experts(other) is None
+
+
+def test_training_continues_from_committed_experts_with_a_fresh_replay(tmp_path):
+    """--continue-experts on another machine (a fresh data folder): the committed networks go on
+    training, with their evaluation history, to the new --steps; the datasets and a new export
+    come from the continued run; other settings and too few steps are refused."""
+    sac = TINY + ",conditioned=True,batch=128"
+    exp = tmp_path / "experts"
+    first = collect.CollectConfig(env="point_robot", data_dir=str(tmp_path / "a"), steps=600,
+                                  sac=sac, n_trajectories=5, export_experts=True,
+                                  experts_dir=str(exp))
+    collect.build_datasets(first)
+    saved = torch.load(exp / "point_robot" / collect.NETWORKS)
+    assert set(saved) == set(collect.SAC.NETWORKS)
+    more = dataclasses.replace(first, data_dir=str(tmp_path / "b"), steps=900,
+                               continue_experts=True)
+    loaded = {}
+    real = collect.continue_from_experts
+
+    def spy(cfg, agent, key, run):
+        out = real(cfg, agent, key, run)
+        loaded.update(actor=copy.deepcopy(agent.actor.state_dict()), updates=agent.updates)
+        return out
+    with pytest.MonkeyPatch.context() as m:
+        m.setattr(collect, "continue_from_experts", spy)
+        collect.build_datasets(more)
+    for k, v in saved["actor"].items():      # training started from the committed networks
+        torch.testing.assert_close(loaded["actor"][k], v)
+    assert loaded["updates"] == saved["updates"]
+    sac_cfg = collect.resolved_sac(more)
+    ck = torch.load(tmp_path / "b/point_robot/sac/ckpt.pt", weights_only=False)
+    # the fresh replay fills for seed_steps rounds with the expert's actions, then one update
+    # per round
+    assert ck["agent"]["updates"] == saved["updates"] + 900 - 600 - sac_cfg.seed_steps
+    assert ck["history"]["continued"][0]["round"] == 600
+    assert ck["history"]["continued"][0]["key"]["sac"]["steps"] == 600
+    assert ck["history"]["step"][-1] == 900 and ck["history"]["step"][0] <= 600
+    manifest = json.loads((exp / "point_robot/manifest.json").read_text())
+    assert manifest["key"]["sac"]["steps"] == 900 and manifest["history"]["continued"]
+    assert collect.committed_experts(dataclasses.replace(more, continue_experts=False)) \
+        == exp / "point_robot"
+    for kind in collect.DATA_KINDS:
+        collect.load_dataset("point_robot", kind, tmp_path / "b")
+    with pytest.raises(collect.bk.UserError, match="at round 900"):
+        collect.train_experts(dataclasses.replace(more, data_dir=str(tmp_path / "c")))
+    with pytest.raises(collect.bk.UserError, match="hidden: 32 there, 48 here"):
+        collect.train_experts(dataclasses.replace(more, data_dir=str(tmp_path / "d"),
+                                                  steps=1200, sac=sac + ",hidden=48"))
 
 
 COMMITTED = sorted(p.parent.name for p in collect.EXPERTS_DIR.glob("*/manifest.json"))
