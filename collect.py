@@ -116,7 +116,7 @@ CPU_PRESETS: dict[str, dict] = {
                   capacity=steps, eval_every=10_000, eval_episodes=1, conditioned=True,
                   task_code="params", updates_per_round=1)
        for name, steps in (("cheetah_vel", 60_000), ("cheetah_dir", 200_000),
-                           ("ant_dir", 300_000), ("hopper_params", 300_000),
+                           ("ant_dir", 300_000), ("hopper_params", 100_000),
                            ("walker_params", 300_000))},
 }
 
