@@ -760,8 +760,9 @@ def _run_key(cfg: CollectConfig, sac: SACConfig) -> dict:
 
 
 def train_experts(cfg: CollectConfig) -> Path:
-    """Train one SAC expert per task (all tasks batched). Resumes from `sac/ckpt.pt` when it
-    exists. Writes `sac/actor_step{N}.pt` snapshots with their evaluation returns at every
+    """Train one SAC expert per task (all tasks batched), or the task-conditioned one. Resumes
+    from `sac/ckpt.pt` when it exists; else, with `continue_experts`, starts from the committed
+    experts' networks (`continue_from_experts`). Writes `sac/actor_step{N}.pt` snapshots with their evaluation returns at every
     evaluation, and returns the run folder."""
     fam = envs.get_family(cfg.env)
     sac_cfg = resolved_sac(cfg)
@@ -997,7 +998,8 @@ def committed_experts(cfg: CollectConfig) -> Path | None:
     return d if manifest.get("key") == _run_key(cfg, resolved_sac(cfg)) else None
 
 
-NETWORKS = "agent.pt"  # the final actor, critics, target critics and temperature (no optimiser)
+# the final actor, critics, target critics and temperature (no optimiser state)
+AGENT_FILE = "agent.pt"
 RESIZABLE = ("steps", "capacity", "seed_steps", "eval_every")  # what --steps may rescale
 
 
@@ -1013,9 +1015,10 @@ def continue_from_experts(cfg: CollectConfig, agent: SAC, key: dict, run: Path):
     except (OSError, ValueError):
         raise bk.UserError(f"--continue-experts: no committed experts in {d}; train with "
                            f"python collect.py --env {cfg.env} --export-experts") from None
-    if not (d / NETWORKS).exists():
-        raise bk.UserError(f"--continue-experts: {d} holds actor snapshots only (no {NETWORKS})"
-                           f"; export them again from their run with --export-experts")
+    if not (d / AGENT_FILE).exists():
+        raise bk.UserError(f"--continue-experts: {d} holds actor snapshots only (no "
+                           f"{AGENT_FILE}); export them again from their run with "
+                           f"--export-experts")
     old = manifest["key"]
     differ = sorted(k for k in set(old["sac"]) | set(key["sac"])
                     if k not in RESIZABLE and old["sac"].get(k) != key["sac"].get(k))
@@ -1037,7 +1040,7 @@ def continue_from_experts(cfg: CollectConfig, agent: SAC, key: dict, run: Path):
     run.mkdir(parents=True, exist_ok=True)
     for s in manifest["snapshots"]:
         (run / f"actor_step{s}.pt").write_bytes((d / f"actor_step{s}.pt").read_bytes())
-    agent.load_networks(torch.load(d / NETWORKS, map_location=agent.device))
+    agent.load_networks(torch.load(d / AGENT_FILE, map_location=agent.device))
     return at, history
 
 
@@ -1054,7 +1057,7 @@ def export_experts(cfg: CollectConfig, run: Path) -> Path:
     for s in steps:
         (d / f"actor_step{s}.pt").write_bytes((run / f"actor_step{s}.pt").read_bytes())
     ck = torch.load(run / "ckpt.pt", weights_only=False)["agent"]
-    torch_save(d / NETWORKS, {k: ck[k] for k in SAC.NETWORKS})
+    torch_save(d / AGENT_FILE, {k: ck[k] for k in SAC.NETWORKS})
     returns = {}
     for kind in DATA_KINDS:
         side = dataset_paths(cfg.data_dir, cfg.env, kind)[1]

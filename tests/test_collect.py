@@ -374,7 +374,7 @@ def test_training_continues_from_committed_experts_with_a_fresh_replay(tmp_path)
                                   sac=sac, n_trajectories=5, export_experts=True,
                                   experts_dir=str(exp))
     collect.build_datasets(first)
-    saved = torch.load(exp / "point_robot" / collect.NETWORKS)
+    saved = torch.load(exp / "point_robot" / collect.AGENT_FILE)
     assert set(saved) == set(collect.SAC.NETWORKS)
     more = dataclasses.replace(first, data_dir=str(tmp_path / "b"), steps=900,
                                continue_experts=True)
@@ -444,7 +444,7 @@ def test_committed_experts_match_the_preset_and_rebuild_their_returns(family):
     se = spread * np.sqrt(1 / n_eps + 1 / n_rec)                      # s.e. of each difference
     diff = ret.mean(1) - recorded
     # thresholds: over 100 seeds (point_robot) and 15 (cheetah_vel) of the right experts the
-    # largest values seen were 3.1 and 6.3; on cheetah_vel a reversed task code gives 345 and
+    # largest values seen were 3.1 and 6.3 (both point_robot; hopper_params not calibrated); on cheetah_vel a reversed task code gives 345 and
     # 406, the snapshot one evaluation before the final one 14 and 26
     assert abs(diff.mean()) <= 5 * np.sqrt((se ** 2).sum()) / fam.n_tasks, (diff, se)
     assert (np.abs(diff) <= 8 * se).all(), (diff, se)               # no task far off
