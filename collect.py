@@ -17,6 +17,9 @@ losses are summed, so every task follows exactly its own SAC gradient. The MuJoC
 trains ONE task-conditioned expert (`SACConfig.conditioned`): the task's code
 (`envs.task_codes`) appended to the observation, one batch across all tasks per update.
 
+Meta-World ML1 (beyond the paper) has no SAC CPU preset: its datasets come from Meta-World's
+scripted policies with Gaussian action noise (`scripted_datasets`, docs/metaworld.md).
+
 Experts survive a new machine: `--export-experts` copies the snapshots behind the datasets to
 `experts/<family>/`, and a later `python collect.py --env F` rolls those out instead of training
 (`build_datasets`). `--export-minari` writes the datasets as Minari datasets; `load_dataset(...,
@@ -55,7 +58,7 @@ import warnings
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, NamedTuple
 
 import numpy as np
 import torch
@@ -121,18 +124,33 @@ CPU_PRESETS: dict[str, dict] = {
 }
 
 
+QUICK_SAC_STEPS = 4000          # --quick: SAC steps per task
+QUICK_SCRIPTED_EPISODES = 5     # --quick: scripted episodes per task
+EXPERTS = ("sac", "scripted")
+
+
 def sac_preset(family: str, preset: str) -> SACConfig:
     if preset == "paper":
         return SACConfig()
     if preset == "cpu":
+        if family not in CPU_PRESETS:
+            raise ValueError(f"--preset cpu: {family} has no CPU SAC preset (its datasets come "
+                             f"from scripted experts); use --expert scripted or --preset paper")
         return SACConfig(**CPU_PRESETS[family])
     raise ValueError(f"unknown preset {preset!r}; choose 'cpu' or 'paper'")
+
+
+def expert_kind(cfg) -> str:
+    """Where the family's datasets come from: --expert, else scripted for ML1 and SAC else."""
+    return cfg.expert or ("scripted" if cfg.env in SCRIPTED else "sac")
 
 
 @dataclass
 class CollectConfig:
     env: str = "point_robot"        # task family (envs.py)
-    preset: str = "cpu"             # 'cpu' (sized for 2 cores) or 'paper' (official SAC settings)
+    expert: str = ""                # 'sac' or 'scripted' (ML1 only); "": scripted for ML1, else sac
+    preset: str = "cpu"             # SAC: 'cpu' (sized for 2 cores) or 'paper' (official settings)
+    quick: bool = False             # gentle --quick's data: SAC 4000 steps / 5 scripted episodes
     seed: int = 0                   # training seed; env k uses seed + k, evaluation seed + 100
     device: str = "cpu"             # 'cpu' or 'cuda'
     data_dir: str = "data"          # datasets go to <data_dir>/<env>/
@@ -397,33 +415,44 @@ class Replay:
 # ---------------------------------------------------------------------------------------------
 # Rollouts in lock-step (evaluation and dataset collection)
 # ---------------------------------------------------------------------------------------------
-def rollout(family: str, task_ids, policy, n_episodes: int, seed: int, record: bool = False):
+class Rollout(NamedTuple):
+    returns: np.ndarray             # [n_tasks, n_episodes]
+    transitions: list | None        # per task, a dict of arrays in dataset format (`record`)
+    success: np.ndarray | None      # [n_tasks, n_episodes] 1.0 where info["success"] was ever
+                                    # set in the episode; None for families without success
+
+
+def rollout(family: str, task_ids, policy, n_episodes: int, seed: int,
+            record: bool = False) -> Rollout:
     """Run `policy(obs [n, obs_dim]) -> actions [n, act_dim]` on one env per task until every
-    task has `n_episodes` finished episodes. Returns (returns [n, n_episodes], transitions),
-    transitions being per-task dicts of arrays in dataset format (only when `record`)."""
+    task has `n_episodes` finished episodes."""
     venv = envs.TaskVecEnv(family, task_ids, seed=seed)
     obs, _ = venv.reset()
     n = venv.num_envs
     done_eps = np.zeros(n, dtype=np.int64)
-    ep_ret = np.zeros(n)
-    returns = np.zeros((n, n_episodes))
+    ep_ret, ep_succ = np.zeros(n), np.zeros(n)
+    returns, success = np.zeros((n, n_episodes)), np.zeros((n, n_episodes))
     buf = [[] for _ in range(n)]
     while done_eps.min() < n_episodes:
         act = policy(obs)
         next_obs, rew, term, trunc, info = venv.step(act)
         active = done_eps < n_episodes  # tasks already done keep stepping but are not recorded
         ep_ret += rew
+        ep_succ = np.maximum(ep_succ, info.get("success", 0.0))
         if record:
             for k in np.flatnonzero(active):
                 buf[k].append((obs[k], act[k], rew[k], info["final_obs"][k], term[k], trunc[k],
                                done_eps[k]))
         for k in np.flatnonzero((term | trunc) & active):
             returns[k, done_eps[k]] = ep_ret[k]
+            success[k, done_eps[k]] = ep_succ[k]
         ep_ret[term | trunc] = 0.0
+        ep_succ[term | trunc] = 0.0
         done_eps += ((term | trunc) & active)
         obs = next_obs
+    success = success if venv.fam.has_success else None
     if not record:
-        return returns, None
+        return Rollout(returns, None, success)
     trans = []
     for k, rows in enumerate(buf):
         cols = list(zip(*rows))
@@ -433,7 +462,7 @@ def rollout(family: str, task_ids, policy, n_episodes: int, seed: int, record: b
                       "terminated": np.array(cols[4], bool), "truncated": np.array(cols[5], bool),
                       "task": np.full(len(rows), venv.task_ids[k], np.int64),
                       "episode": np.array(cols[6], np.int64)})
-    return returns, trans
+    return Rollout(returns, trans, success)
 
 
 def random_policy(act_dim, seed):
@@ -715,7 +744,9 @@ def parse_overrides(text: str, cls):
 def resolved_sac(cfg: CollectConfig) -> SACConfig:
     sac = dataclasses.replace(sac_preset(cfg.env, cfg.preset),
                               **parse_overrides(cfg.sac, SACConfig))
-    if cfg.steps:
+    steps = cfg.steps or (QUICK_SAC_STEPS if cfg.quick else 0)
+    if steps:
+        cfg = dataclasses.replace(cfg, steps=steps)
         sac.steps = cfg.steps
         sac.capacity = min(sac.capacity, cfg.steps)
         sac.seed_steps = min(sac.seed_steps, cfg.steps // 4)
@@ -725,8 +756,21 @@ def resolved_sac(cfg: CollectConfig) -> SACConfig:
 
 def check_config(cfg: CollectConfig):
     envs.get_family(cfg.env)
-    sac_preset(cfg.env, cfg.preset)
-    sac = resolved_sac(cfg)
+    if cfg.expert not in ("", *EXPERTS):
+        raise ValueError(f"--expert {cfg.expert!r}: choose one of {', '.join(EXPERTS)}")
+    if expert_kind(cfg) == "scripted":
+        if cfg.env not in SCRIPTED:
+            raise ValueError(f"--expert scripted: {cfg.env} has no scripted expert; the "
+                             f"families with one are {', '.join(SCRIPTED)}")
+        bad = [f"--{k}" for k in ("steps", "sac") if getattr(cfg, k)] + \
+            [f"--{k.replace('_', '-')}" for k in ("export_experts", "continue_experts")
+             if getattr(cfg, k)]
+        if bad:
+            raise ValueError(f"{', '.join(bad)}: SAC options, but {cfg.env}'s datasets come "
+                             f"from scripted experts (--expert sac trains SAC instead)")
+    else:
+        sac_preset(cfg.env, cfg.preset)
+    sac = resolved_sac(cfg) if expert_kind(cfg) == "sac" else SACConfig()
     if sac.task_code not in envs.TASK_CODES:
         raise ValueError(f"--sac task_code={sac.task_code}: choose one of "
                          f"{', '.join(envs.TASK_CODES)}")
@@ -951,9 +995,9 @@ def make_datasets(cfg: CollectConfig, run: Path) -> list[Path]:
             actor, codes = _actor_from(run, fam, sac_cfg, [p[i] for p in picks], cfg.device)
             with torch.random.fork_rng(devices=[]):  # the data depends on the snapshots alone
                 torch.manual_seed(cfg.seed + 1 + 1000 * i)
-                ret, trans = rollout(cfg.env, list(range(fam.n_tasks)),
-                                     lambda o: actor_act(actor, o, True, cfg.device, codes),
-                                     share[i], cfg.seed + 1 + 1000 * i, record=True)
+                ret, trans, _ = rollout(cfg.env, list(range(fam.n_tasks)),
+                                        lambda o: actor_act(actor, o, True, cfg.device, codes),
+                                        share[i], cfg.seed + 1 + 1000 * i, record=True)
             if i:  # episode ids continue across the parts of a mixed dataset
                 for k, t in enumerate(trans):
                     t["episode"] = t["episode"] + sum(share[:i])
@@ -973,6 +1017,128 @@ def make_datasets(cfg: CollectConfig, run: Path) -> list[Path]:
         r = np.array(meta["dataset_return"])
         print(f"[collect] {npz}: {len(arrays['rew'])} transitions, return mean {r.mean():.2f} "
               f"(min {r.min():.2f}, max {r.max():.2f})")
+        written.append(npz)
+    return written
+
+
+# ---------------------------------------------------------------------------------------------
+# Scripted experts (Meta-World ML1): the benchmark's hand-written policies with action noise
+# ---------------------------------------------------------------------------------------------
+SCRIPTED = {"ml1_reach": "SawyerReachV3Policy", "ml1_push": "SawyerPushV3Policy",
+            "ml1_pick_place": "SawyerPickPlaceV3Policy"}
+# Gaussian action noise (std; actions then clipped to [-1, 1]). expert: the scripted policy with
+# little noise. medium: per task, the level of NOISE_GRID whose probe return is nearest the
+# midpoint of the uniform-random and the expert return (the SAC medium's definition, noise in
+# place of training time). mixed: equal shares of MIXED_NOISE, from expert to near-random (the
+# SAC mixed's 5 snapshots along training).
+EXPERT_NOISE = 0.1
+NOISE_GRID = (0.1, 0.2, 0.3, 0.5, 0.7, 1.0, 1.5, 2.0, 3.0)
+MIXED_NOISE = (0.1, 0.3, 0.7, 1.5, 3.0)
+
+
+def scripted_policy(family: str, task_ids, noise, seed: int):
+    """obs [n, 39] -> actions [n, 4]. Meta-World's scripted policies read the goal at
+    obs[36:39], which ML1 hides (zeros), so the policy, and only the policy, is given each
+    task's goal; the dataset keeps the observation the agent sees. `noise`: one std, or one
+    per task."""
+    pi = getattr(envs.metaworld().policies, SCRIPTED[family])()
+    goals = envs.ml1_goals(family, task_ids)
+    std = np.broadcast_to(np.asarray(noise, np.float64), (len(goals),))[:, None]
+    rng = np.random.default_rng(seed)
+
+    def act(obs):
+        full = np.asarray(obs, np.float64).copy()
+        full[:, 36:39] = goals
+        with warnings.catch_warnings():  # "Constant(s) may be too high": clipped, as intended
+            warnings.filterwarnings("ignore", "Constant", UserWarning, "metaworld.policies")
+            a = np.stack([pi.get_action(o) for o in full])
+        return np.clip(a + std * rng.standard_normal(a.shape), -1.0, 1.0)
+    return act
+
+
+def scripted_probe(family: str, seed: int, grid: bool) -> dict:
+    """One episode per task of the uniform-random policy and (`grid`) of every NOISE_GRID
+    level: {"random" or std: (returns [n_tasks], success [n_tasks])}."""
+    fam = envs.get_family(family)
+    tasks = list(range(fam.n_tasks))
+    out = {"random": rollout(family, tasks, random_policy(fam.act_dim, seed + 100), 1, seed + 100)}
+    for j, std in enumerate(tqdm(NOISE_GRID if grid else (), desc=f"{family}: noise levels",
+                                 file=sys.stdout, dynamic_ncols=True)):
+        out[std] = rollout(family, tasks, scripted_policy(family, tasks, std, seed + 200 + j),
+                           1, seed + 100)
+    return {k: (r.returns[:, 0], r.success[:, 0]) for k, r in out.items()}
+
+
+def scripted_noise(probe: dict, kind: str) -> list[list[float]]:
+    """Noise std per task and part (as choose_checkpoints' snapshots per task and part)."""
+    n = len(probe["random"][0])
+    if kind == "expert":
+        return [[EXPERT_NOISE] for _ in range(n)]
+    if kind == "mixed":
+        return [list(MIXED_NOISE) for _ in range(n)]
+    rets = np.stack([probe[s][0] for s in NOISE_GRID])       # [levels, tasks]
+    mid = 0.5 * (probe["random"][0] + probe[EXPERT_NOISE][0])
+    return [[NOISE_GRID[j]] for j in np.abs(rets - mid).argmin(0)]
+
+
+def scripted_datasets(cfg: CollectConfig) -> list[Path]:
+    """expert / medium / mixed of an ML1 family by rollouts of its scripted expert, 500-step
+    episodes, `n_trajectories` per task (CTMRL's 45; --quick 5). Each kind is written once
+    complete (atomically); an interrupted collection redoes the kind it was in."""
+    fam = envs.get_family(cfg.env)
+    n_traj = cfg.n_trajectories or (QUICK_SCRIPTED_EPISODES if cfg.quick
+                                    else fam.defaults.n_trajectories)
+    tasks = list(range(fam.n_tasks))
+    probe, written = None, []
+    for kind in cfg.kinds.split(","):
+        npz, side = dataset_paths(cfg.data_dir, cfg.env, kind)
+        key = {"expert": "scripted", "policy": SCRIPTED[cfg.env], "kind": kind,
+               "seed": cfg.seed, "n_trajectories": n_traj,
+               "noise": {"expert": EXPERT_NOISE, "grid": NOISE_GRID, "mixed": MIXED_NOISE}}
+        key = json.loads(json.dumps(key))  # tuples as lists, as the sidecar reads back
+        if npz.exists() and side.exists():
+            try:
+                if json.loads(side.read_text()).get("source") == key:
+                    written.append(npz)
+                    continue  # already collected with these settings
+            except ValueError:
+                pass
+        if probe is None or (kind == "medium" and EXPERT_NOISE not in probe):
+            probe = scripted_probe(cfg.env, cfg.seed, grid=kind == "medium")
+        noise = scripted_noise(probe, kind)
+        n_parts = len(noise[0])
+        share = [n_traj // n_parts + (i < n_traj % n_parts) for i in range(n_parts)]
+        parts, part_returns, part_success = [], [], []
+        for i in range(n_parts):
+            pol = scripted_policy(cfg.env, tasks, [nz[i] for nz in noise],
+                                  cfg.seed + 1 + 1000 * i)
+            print(f"[collect] {cfg.env} {kind}: part {i + 1}/{n_parts}, {share[i]} episodes "
+                  f"per task of {fam.max_steps} steps")
+            ret, trans, succ = rollout(cfg.env, tasks, pol, share[i], cfg.seed + 1 + 1000 * i,
+                                       record=True)
+            if i:  # episode ids continue across the parts of a mixed dataset
+                for t in trans:
+                    t["episode"] = t["episode"] + sum(share[:i])
+            parts.append(trans)
+            part_returns.append(ret.mean(1).tolist())
+            part_success.append(succ.mean(1).tolist())
+        arrays = {k: np.concatenate([parts[i][t][k] for t in tasks for i in range(n_parts)])
+                  for k in FIELDS}
+        w = np.array(share) / n_traj
+        meta = {"source": key, "obs_dim": fam.obs_dim, "act_dim": fam.act_dim,
+                "tasks": fam.tasks, "train_ids": fam.train_ids, "test_ids": fam.test_ids,
+                "seed": cfg.seed, "noise": noise, "part_returns": part_returns,
+                "part_success": part_success,
+                "dataset_return": (np.array(part_returns).T @ w).tolist(),
+                "dataset_success": (np.array(part_success).T @ w).tolist(),
+                "random_return": probe["random"][0].tolist(),
+                "probe": {str(k): {"return": v[0].tolist(), "success": v[1].tolist()}
+                          for k, v in probe.items()},
+                "command": "python collect.py " + " ".join(sys.argv[1:])}
+        save_dataset(cfg.data_dir, cfg.env, kind, arrays, meta)
+        r, sr = np.array(meta["dataset_return"]), np.array(meta["dataset_success"])
+        print(f"[collect] {npz}: {len(arrays['rew'])} transitions, return mean {r.mean():.1f} "
+              f"(min {r.min():.1f}), success rate {sr.mean():.2f} (min {sr.min():.2f})")
         written.append(npz)
     return written
 
@@ -1071,7 +1237,10 @@ def export_experts(cfg: CollectConfig, run: Path) -> Path:
 
 def build_datasets(cfg: CollectConfig) -> list[Path]:
     """The family's datasets: rolled out from the committed experts when they match these
-    settings (minutes), else from newly trained ones (hours)."""
+    settings (minutes), else from newly trained ones (hours). ML1: Meta-World's scripted
+    experts (`scripted_datasets`)."""
+    if expert_kind(cfg) == "scripted":
+        return scripted_datasets(cfg)
     src = committed_experts(cfg) if cfg.use_experts and not cfg.continue_experts else None
     if src is not None:
         print(f"[collect] {cfg.env}: rolling out the committed experts in {src}")

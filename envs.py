@@ -12,10 +12,16 @@ rewards, termination, time limits) follows the official code, LAMDA-RL/GENTLE @ 
     hopper_params  rand_param_envs/hopper_rand_params.py            20 physics draws       dynamics
     walker_params  rand_param_envs/walker2d_rand_params.py          20 physics draws       dynamics
 
+Beyond the paper, Meta-World ML1 (metaworld 3.1.1, imported only when used), where later offline
+meta-RL work compares against GENTLE (IDAQ, CSRO, CTMRL):
+
+    ml1_reach, ml1_push, ml1_pick_place   metaworld.ML1(<skill>-v3, seed=1337)   50 goals   reward
+
 Conventions shared by every family (and relied on by collect.py / gentle.py / baselines.py):
   * Task parameters are drawn exactly as the official code draws them: one legacy NumPy stream
     seeded with 1337, in the official order, so task ids mean the same thing as in the paper.
-    Train tasks are ids 0-9, test tasks ids 10-19 (cheetah_dir: train = test = {0, 1}).
+    Train tasks are ids 0-9, test tasks ids 10-19 (cheetah_dir: train = test = {0, 1}; ML1: the
+    benchmark's 50 training goals, ids 0-39 train and 40-49 test, IDAQ's protocol).
   * The policy always acts in [-1, 1]^act_dim; each env maps that box onto its own bounds
     (the official `NormalizedBoxEnv`), so only point_robot (+-0.1) rescales.
   * gymnasium API: reset(seed=) -> (obs, info); step -> (obs, r, terminated, truncated, info).
@@ -30,7 +36,9 @@ Run `python envs.py --env NAME [--json] [--task ID]` to print a family's task ta
 from __future__ import annotations
 
 import argparse
+import functools
 import json
+import pickle
 import re
 import sys
 from dataclasses import dataclass
@@ -98,7 +106,7 @@ def task_codes(family: str, kind: str = "params") -> np.ndarray:
     """What a task-conditioned SAC expert sees of each task, [n_tasks, d] float32 in [-1, 1]:
     `params` the task's parameters (point_robot's goal, ant_dir's angle as (cos, sin),
     cheetah_vel's speed rescaled from [0, 6], cheetah_dir's direction, hopper / walker's
-    log-multipliers over the log range), `onehot` the task id."""
+    log-multipliers over the log range, ML1's rand_vec over its reset box), `onehot` the id."""
     fam = get_family(family)
     if kind == "onehot":
         return np.eye(fam.n_tasks, dtype=np.float32)
@@ -106,7 +114,11 @@ def task_codes(family: str, kind: str = "params") -> np.ndarray:
         raise ValueError(f"task code {kind!r}: choose one of {', '.join(TASK_CODES)}")
     codes = []
     for t in fam.tasks:
-        if "goal" in t:
+        if "rand_vec" in t:  # the skill's reset box -> [-1, 1] (fixed coordinates -> 0)
+            low, high = _ml1_reset_box(family)
+            span = np.where(high > low, high - low, 1.0)
+            c = np.where(high > low, 2.0 * (np.asarray(t["rand_vec"]) - low) / span - 1.0, 0.0)
+        elif "goal" in t:
             c = t["goal"]
         elif family == "ant_dir":
             c = [np.cos(t["direction"]), np.sin(t["direction"])]
@@ -375,6 +387,127 @@ class WalkerParamsEnv(_RandParamsMixin, Walker2dEnv):
 
 
 # ---------------------------------------------------------------------------------------------
+# Meta-World ML1 (metaworld 3.1.1, imported lazily): one manipulation skill, the goal varies
+# ---------------------------------------------------------------------------------------------
+ML1_SKILLS = {"ml1_reach": "reach-v3", "ml1_push": "push-v3", "ml1_pick_place": "pick-place-v3"}
+ML1_INSTALL = "pip install metaworld==3.1.1 (with mujoco==3.3.0, as in requirements.txt)"
+
+
+def metaworld():
+    """The metaworld module, imported on first use (the other families never import it)."""
+    try:
+        import metaworld
+        import metaworld.policies  # noqa: F401 (the scripted experts, collect.py)
+    except ImportError:
+        raise ImportError(f"the ML1 families need Meta-World: {ML1_INSTALL}") from None
+    return metaworld
+
+
+@functools.cache
+def _ml1(family: str):
+    """The benchmark object `metaworld.ML1(skill, seed=1337)`, once per process. Its goals
+    come from the global NumPy stream seeded with 1337 (state restored afterwards).
+    gymnasium.make("Meta-World/ML1-train") cannot build it (a vector env only, metaworld #541)."""
+    return metaworld().ML1(ML1_SKILLS[family], seed=TASK_SEED)
+
+
+def ml1_tasks(family: str) -> list[dict]:
+    """The benchmark's 50 training goals in its order; a task's parameters are its `rand_vec`
+    (reset positions: object then goal, for reach the unused puck then the goal). Meta-World's
+    own ML1 test goals (`test_tasks`, drawn with seed 1338) are another set, not used here."""
+    return [{"rand_vec": pickle.loads(t.data)["rand_vec"].tolist()}
+            for t in _ml1(family).train_tasks]
+
+
+@functools.cache
+def _ml1_reset_box(family: str) -> tuple[np.ndarray, np.ndarray]:
+    env = metaworld().env_dict.ALL_V3_ENVIRONMENTS[ML1_SKILLS[family]]()
+    box = env._random_reset_space
+    env.close()
+    return np.asarray(box.low, np.float64), np.asarray(box.high, np.float64)
+
+
+@functools.cache
+def _ml1_goals(family: str) -> np.ndarray:
+    goals = []
+    for t in range(get_family(family).n_tasks):
+        env = get_family(family).make(t)
+        env.reset()
+        goals.append(env.goal())
+        env.close()
+    return np.stack(goals)
+
+
+def ml1_goals(family: str, task_ids) -> np.ndarray:
+    """[len(task_ids), 3] the tasks' goal positions (where the observation has zeros)."""
+    return _ml1_goals(family)[list(task_ids)]
+
+
+class MetaWorldEnv(_TaskEnvMixin, gym.Env):
+    """One ML1 task: Meta-World's Sawyer env of the skill with the task's goal set
+    (`set_task`). Obs 39-D with the goal hidden (obs[36:39] = 0, ML1's partially_observable);
+    actions [-1, 1]^4 (xyz hand displacement, gripper); reward Meta-World's (0-10 per step);
+    `info["success"]` is 1.0 at a step where the skill's goal is reached. No termination: the
+    500-step time limit ends every episode. Resets draw nothing once the task is set (the
+    object and goal sit at the task's rand_vec), so episodes do not depend on the seed."""
+
+    family: str
+    metadata = {"render_modes": []}
+
+    def __init__(self, task: int = 0, render_mode=None):
+        cls = metaworld().env_dict.ALL_V3_ENVIRONMENTS[ML1_SKILLS[self.family]]
+        self.mw = cls()
+        self.observation_space = _obs_box(39)
+        self.action_space = _policy_box(4)
+        self._init_task(task)
+
+    def _apply_task(self, params):
+        self.mw.set_task(_ml1(self.family).train_tasks[self.task])
+
+    # the simulator, for TaskVecEnv's exact snapshots
+    model = property(lambda self: self.mw.model)
+    data = property(lambda self: self.mw.data)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        obs, _ = self.mw.reset()
+        return obs.astype(np.float32), {"task": self.task}
+
+    def step(self, action):
+        a = check_action(action, 4, self.family)
+        obs, reward, _, _, info = self.mw.step(a.astype(np.float32))
+        info = {**info, "success": float(info["success"]), "task": self.task}
+        return obs.astype(np.float32), float(reward), False, False, info
+
+    def goal(self) -> np.ndarray:
+        """The task's goal position, which the observation hides (for the scripted experts)."""
+        return np.asarray(self.mw._target_pos, np.float64).copy()
+
+    # Meta-World state outside the simulator that the next step reads
+    def extra_state(self) -> dict:
+        return {"t": self.mw.curr_path_length, "prev_obs": self.mw._prev_obs.copy()}
+
+    def load_extra_state(self, state: dict):
+        self.mw.curr_path_length = int(state["t"])
+        self.mw._prev_obs = np.array(state["prev_obs"])
+
+    def close(self):
+        self.mw.close()
+
+
+class ML1ReachEnv(MetaWorldEnv):
+    family = "ml1_reach"
+
+
+class ML1PushEnv(MetaWorldEnv):
+    family = "ml1_push"
+
+
+class ML1PickPlaceEnv(MetaWorldEnv):
+    family = "ml1_pick_place"
+
+
+# ---------------------------------------------------------------------------------------------
 # Family registry (one place for ids, splits, sizes and the official per-family settings)
 # ---------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
@@ -408,6 +541,7 @@ class Family:
     act_dim: int
     max_steps: int
     n_tasks: int = 20
+    n_train: int = 10               # train ids 0..n_train-1, test ids the rest (none: = train)
     defaults: FamilyDefaults = FamilyDefaults()
 
     @property
@@ -416,11 +550,15 @@ class Family:
 
     @property
     def train_ids(self) -> list[int]:  # official: tasks[:n_train]
-        return [0, 1] if self.n_tasks == 2 else list(range(10))
+        return list(range(self.n_train))
 
     @property
-    def test_ids(self) -> list[int]:  # official: tasks[-n_eval:]
-        return [0, 1] if self.n_tasks == 2 else list(range(10, 20))
+    def test_ids(self) -> list[int]:  # official: tasks[-n_eval:]; cheetah_dir: the train tasks
+        return list(range(self.n_train, self.n_tasks)) or self.train_ids
+
+    @property
+    def has_success(self) -> bool:  # info["success"] at every step (Meta-World)
+        return self.name in ML1_SKILLS
 
     def check_task(self, task) -> int:
         if isinstance(task, (bool, np.bool_)) or not isinstance(task, (int, np.integer)) \
@@ -447,7 +585,7 @@ FAMILIES: dict[str, Family] = {f.name: f for f in [
            defaults=_D(cvae_hidden=128, cvae_latent=64)),
     Family("cheetah_vel", "gentle/CheetahVel-v0", CheetahVelEnv, cheetah_vel_tasks, 20, 6, 200),
     Family("cheetah_dir", "gentle/CheetahDir-v0", CheetahDirEnv, cheetah_dir_tasks, 20, 6, 200,
-           n_tasks=2, defaults=_D(n_trajectories=100, meta_batch=4, n_aug_neg_tasks=1,
+           n_tasks=2, n_train=2, defaults=_D(n_trajectories=100, meta_batch=4, n_aug_neg_tasks=1,
                                    pool_refill_tasks=2)),
     Family("hopper_params", "gentle/HopperParams-v0", HopperParamsEnv,
            lambda: rand_params_tasks(nbody=5, nv=6, ngeom=5), 11, 3, 200,
@@ -455,7 +593,14 @@ FAMILIES: dict[str, Family] = {f.name: f for f in [
     Family("walker_params", "gentle/WalkerParams-v0", WalkerParamsEnv,
            lambda: rand_params_tasks(nbody=8, nv=9, ngeom=8), 17, 6, 200,
            defaults=_D(**_DYNAMICS)),
+    # ML1: 45 scripted trajectories per task (CTMRL's ML1 config); one-shot context one episode
+    *[Family(name, gym_id, cls, functools.partial(ml1_tasks, name), 39, 4, 500, n_tasks=50,
+             n_train=40, defaults=_D(n_trajectories=45, online_context=500))
+      for name, gym_id, cls in (("ml1_reach", "gentle/ML1Reach-v0", ML1ReachEnv),
+                                ("ml1_push", "gentle/ML1Push-v0", ML1PushEnv),
+                                ("ml1_pick_place", "gentle/ML1PickPlace-v0", ML1PickPlaceEnv))],
 ]}
+ML1_FAMILIES = tuple(ML1_SKILLS)
 
 
 def describe(name: str, fmt=str) -> str:
@@ -505,6 +650,7 @@ for _f in FAMILIES.values():
 # ---------------------------------------------------------------------------------------------
 class TaskVecEnv(gym.vector.VectorEnv):
     """Env k runs task `task_ids[k]`; all step together. Batched arrays are [n_envs, dim].
+    Families that report success (ML1) also return `info["success"]` [n_envs] (1.0 or 0.0).
 
     Same-step auto-reset: when env k terminates or hits the time limit, the returned obs[k] is
     already the first obs of its next episode and `info["final_obs"][k]` is the true next
@@ -573,20 +719,22 @@ class TaskVecEnv(gym.vector.VectorEnv):
         if not np.all(np.isfinite(actions)):
             raise ValueError(f"{self.fam.name}: actions have non-finite entries")
         actions = np.clip(actions, -1.0, 1.0)
+        info = {"task": np.array(self.task_ids)}
         if self.envs is None:
             obs, rew, term = self._point_step(actions)
         else:
-            out = [env.step(a)[:3] for env, a in zip(self.envs, actions)]
+            out = [env.step(a) for env, a in zip(self.envs, actions)]
             obs = np.stack([o[0] for o in out])
             rew = np.array([o[1] for o in out])
             term = np.array([o[2] for o in out])
+            if self.fam.has_success:
+                info["success"] = np.array([o[4]["success"] for o in out])
         self.t += 1
         trunc = (self.t >= self.fam.max_steps) & ~term
-        final_obs = obs.copy()
+        info["final_obs"] = obs.copy()
         for k in np.flatnonzero(term | trunc):
             obs[k] = self._reset_one(k)
             self.t[k] = 0
-        info = {"task": np.array(self.task_ids), "final_obs": final_obs}
         return obs, rew.astype(np.float64), term, trunc, info
 
     # Exact snapshots (for resumable data collection): simulator state incl. MuJoCo's warm start,
@@ -603,7 +751,9 @@ class TaskVecEnv(gym.vector.VectorEnv):
                 mujoco.mj_getState(env.model, env.data, buf, spec)
                 sims.append(buf)
             rngs = [env.np_random.bit_generator.state for env in self.envs]
-        return {"task_ids": list(self.task_ids), "t": self.t.copy(), "sim": sims, "rng": rngs}
+        extra = [env.extra_state() for env in self.envs or [] if hasattr(env, "extra_state")]
+        return {"task_ids": list(self.task_ids), "t": self.t.copy(), "sim": sims, "rng": rngs,
+                "extra": extra}
 
     def set_state(self, state: dict):
         if list(state["task_ids"]) != self.task_ids:
@@ -619,8 +769,12 @@ class TaskVecEnv(gym.vector.VectorEnv):
         spec = mujoco.mjtState.mjSTATE_INTEGRATION
         for env, sim, s in zip(self.envs, state["sim"], state["rng"]):
             mujoco.mj_setState(env.model, env.data, np.asarray(sim), spec)
-            mujoco.mj_forward(env.model, env.data)
+            mujoco.mj_forward(env.model, env.data)  # derived quantities (what rewards read)
+            # mj_forward also rewrites the solver's warm start: put the saved one back
+            mujoco.mj_setState(env.model, env.data, np.asarray(sim), spec)
             env.np_random.bit_generator.state = s
+        for env, extra in zip(self.envs, state.get("extra", [])):
+            env.load_extra_state(extra)
 
     def close_extras(self, **kwargs):
         for env in self.envs or []:

@@ -239,7 +239,6 @@ def make_config(cls=None, **values) -> Config:
 # on 95 % relabeled context, gives the policy a z that real contexts at evaluation do not.
 SHARED_QUICK = dict(iterations=30, steps_per_iter=100, eval_every=10)
 QUICK = {**SHARED_QUICK, "relabel": False}
-QUICK_COLLECT_STEPS = 4000  # SAC steps per task when --quick has to collect its own datasets
 
 
 def parse_ratio(text: str) -> tuple[int, int]:
@@ -934,8 +933,10 @@ def meta_train(agent: Agent, data: dict, dyn: Dynamics | None, cfg: Shared, star
 # ---------------------------------------------------------------------------------------------
 @torch.no_grad()
 def evaluate(agent, family: str, task_ids, protocol: str, norm, offline: TaskData | None,
-             seed: int, device, episodes: int | None = None) -> np.ndarray:
-    """Mean undiscounted return per task [len(task_ids)], all tasks stepped together.
+             seed: int, device, episodes: int | None = None):
+    """(mean undiscounted return per task [len(task_ids)], success rate per task or None),
+    all tasks stepped together. Success (ML1 only): the episode reached the goal at some step
+    (`info["success"]` at any step), averaged over the task's episodes.
 
     Per task, `episodes` episodes (official: 600 env steps, i.e. 30 for point_robot and 3 for
     the 200-step families) with a deterministic policy. Before each episode, max_steps context
@@ -963,7 +964,7 @@ def evaluate(agent, family: str, task_ids, protocol: str, norm, offline: TaskDat
     else:
         raise ValueError(f"unknown protocol {protocol!r}")
     ctx = []
-    returns = np.zeros((T, episodes))
+    returns, success = np.zeros((T, episodes)), np.zeros((T, episodes))
     obs, _ = venv.reset()
     for ep in range(episodes):
         if protocol == "given_context":
@@ -976,15 +977,17 @@ def evaluate(agent, family: str, task_ids, protocol: str, norm, offline: TaskDat
         running = np.ones(T, dtype=bool)
         for _ in range(L):
             a = agent.act(nz(obs), z, deterministic=True).cpu().numpy()
-            obs, r, term, trunc, _ = venv.step(a)
+            obs, r, term, trunc, info = venv.step(a)
             returns[running, ep] += r[running]
+            if fam.has_success:
+                success[running, ep] = np.maximum(success[running, ep], info["success"][running])
             running &= ~(term | trunc)
             if not running.any():
                 break
         if running.any():
             raise RuntimeError("an episode outlived the time limit")  # cannot happen
         obs = venv.reset()[0] if ep + 1 < episodes else obs  # align all tasks on a new episode
-    return returns.mean(1)
+    return returns.mean(1), (success.mean(1) if fam.has_success else None)
 
 
 def normalizer(norm, device):
@@ -1014,6 +1017,7 @@ def collect_online_context(agent, venv, n: int, nz, device) -> torch.Tensor:
 
 
 HEADLINE = ("given_context_train", "given_context_test", "one_shot_train", "one_shot_test")
+SUCCESS = tuple(f"{k}_success" for k in HEADLINE)  # ML1 only: success rates beside the returns
 
 
 def evaluate_all(agent, cfg: Shared, data, seed) -> dict:
@@ -1025,10 +1029,13 @@ def evaluate_all(agent, cfg: Shared, data, seed) -> dict:
         for split, key in (("train", "eval_train"), ("test", "eval_test")):
             d = data[key]
             for protocol in ("given_context", "one_shot"):
-                r = evaluate(agent, cfg.run.env, d.task_ids, protocol, data["norm"], d, seed,
-                             agent.device)
+                r, sr = evaluate(agent, cfg.run.env, d.task_ids, protocol, data["norm"], d,
+                                 seed, agent.device)
                 out[f"{protocol}_{split}"] = float(r.mean())
                 out[f"{protocol}_{split}_tasks"] = r.tolist()
+                if sr is not None:  # ML1: success rates beside the returns
+                    out[f"{protocol}_{split}_success"] = float(sr.mean())
+                    out[f"{protocol}_{split}_success_tasks"] = sr.tolist()
     return out
 
 
@@ -1071,7 +1078,7 @@ def load_data(cfg: Shared, fam, device):
         print(f"[gentle] {e.args[0].split(';')[0]}: collecting the {r.env} datasets first "
               f"(python collect.py --env {r.env} --data-dir {r.data_dir})")
         c = collect.CollectConfig(env=r.env, data_dir=r.data_dir, seed=0, device=r.device,
-                                  steps=QUICK_COLLECT_STEPS if r.quick else 0)
+                                  quick=r.quick)
         collect.build_datasets(c)
         return load_data(cfg, fam, device)
     train_ids = fam.train_ids[:cfg.data.n_train_tasks]
@@ -1177,7 +1184,8 @@ def train(cfg: Shared, make=None, resolve_fn=None) -> dict:
             res = state["res"] = evaluate_all(agent, cfg, data, r.seed + 100)
             state["eval_s"] += time.time() - t0
             bk.append_csv(metrics, {"iteration": it, "grad_steps": agent.steps,
-                                    **{k: res[k] for k in HEADLINE}, **info,
+                                    **{k: res[k] for k in HEADLINE + SUCCESS if k in res},
+                                    **info,
                                     "train_s": round(state["train_s"], 1),
                                     "eval_s": round(state["eval_s"], 1)})
             bar.set_postfix(gc_test=f"{res['given_context_test']:.2f}",
@@ -1193,7 +1201,8 @@ def train(cfg: Shared, make=None, resolve_fn=None) -> dict:
     meta_train(agent, data, dyn, cfg, state["it"], after_iteration, pool)
     bar.close()
     res = state["res"] or evaluate_all(agent, cfg, data, r.seed + 100)  # resumed at the end
-    final = {**{k: res[k] for k in HEADLINE}, "per_task": {k: res[k + "_tasks"] for k in HEADLINE},
+    shown = [k for k in HEADLINE + SUCCESS if k in res]
+    final = {**{k: res[k] for k in shown}, "per_task": {k: res[k + "_tasks"] for k in shown},
              "iteration": cfg.schedule.iterations, "grad_steps": agent.steps, "env": r.env,
              "algo": agent.algo, "seed": r.seed, "tag": r.tag,
              # which datasets the run saw: seeds trained on re-collected data can be told apart
@@ -1268,7 +1277,8 @@ def run_cli(cfg: Shared, train_fn=None, bench_fn=None):
     except (collect.DatasetError, bk.UserError) as e:
         bk.fail(str(e))
     print(f"[{final['algo']}] {cfg.run.env}: " + ", ".join(f"{k} {final[k]:.2f}"
-                                                           for k in HEADLINE))
+                                                           for k in HEADLINE + SUCCESS
+                                                           if k in final))
 
 
 def main(argv=None):

@@ -224,7 +224,9 @@ def paper_value(table: dict, columns: tuple, row_key, column) -> tuple | None:
 # ---------------------------------------------------------------------------------------------
 # The grid: which runs make which cell (shared by the tables, the figures and --commands)
 # ---------------------------------------------------------------------------------------------
-FAMILIES = list(envs.FAMILIES)               # paper order: point_robot ... walker_params
+# the paper's six, in its order (point_robot ... walker_params); the ML1 families have no
+# table yet: their runs are listed under "Not counted"
+FAMILIES = [f for f in envs.FAMILIES if f not in envs.ML1_FAMILIES]
 METHODS = ("focal", "corro", "borel", "gentle")  # Table 1 column order
 METHOD_NAMES = {"focal": "FOCAL", "corro": "CORRO", "borel": "BOReL", "gentle": "GENTLE"}
 ABLATION_ENV = "ant_dir"                     # the paper's family for Table 4 and both figures
@@ -396,7 +398,9 @@ def load_runs(root: Path) -> list[Run]:
             if (d / "metrics.csv").exists():
                 with open(d / "metrics.csv", newline="") as f:
                     run.metrics = [numeric(r) for r in csv.DictReader(f)]
-            if run.config.get("env") not in FAMILIES:
+            if run.config.get("env") in envs.ML1_FAMILIES:
+                run.reason = "ML1 family: no table yet"
+            elif run.config.get("env") not in FAMILIES:
                 run.reason = f"unknown family {run.config.get('env')!r}"
             else:
                 run.key = run_cell_key(run.config)

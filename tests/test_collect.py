@@ -432,7 +432,7 @@ def test_committed_experts_match_the_preset_and_rebuild_their_returns(family):
                                        "cpu")
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(12345)
-        ret, _ = collect.rollout(family, list(range(fam.n_tasks)),
+        ret, _, _ = collect.rollout(family, list(range(fam.n_tasks)),
                                  lambda o: collect.actor_act(actor, o, True, "cpu", codes),
                                  n_eps, 12345)
     recorded = np.array(manifest["dataset_return"]["expert"])      # mean of the stored episodes
@@ -454,7 +454,7 @@ def test_committed_experts_match_the_preset_and_rebuild_their_returns(family):
 def random_point_robot_data(d, n_episodes=3):
     """A small random-policy point_robot dataset in the npz format."""
     fam = envs.get_family("point_robot")
-    _, trans = collect.rollout("point_robot", list(range(fam.n_tasks)),
+    _, trans, _ = collect.rollout("point_robot", list(range(fam.n_tasks)),
                                collect.random_policy(2, 0), n_episodes, 0, record=True)
     arrays = {k: np.concatenate([t[k] for t in trans]) for k in collect.FIELDS}
     collect.save_dataset(d, "point_robot", "expert", arrays,

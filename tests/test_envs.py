@@ -86,7 +86,8 @@ def test_hopper_task0_masses_match_official():
 # ------------------------------------------------------------------------------- dimensions/API
 @pytest.mark.parametrize("family,obs_dim,act_dim,steps", [
     ("point_robot", 2, 2, 20), ("ant_dir", 27, 8, 200), ("cheetah_vel", 20, 6, 200),
-    ("cheetah_dir", 20, 6, 200), ("hopper_params", 11, 3, 200), ("walker_params", 17, 6, 200)])
+    ("cheetah_dir", 20, 6, 200), ("hopper_params", 11, 3, 200), ("walker_params", 17, 6, 200),
+    ("ml1_reach", 39, 4, 500), ("ml1_push", 39, 4, 500), ("ml1_pick_place", 39, 4, 500)])
 def test_dimensions_and_registration(family, obs_dim, act_dim, steps):
     fam = envs.get_family(family)
     assert (fam.obs_dim, fam.act_dim, fam.max_steps) == (obs_dim, act_dim, steps)
@@ -207,7 +208,7 @@ def test_termination(family, updates, done):
     assert term is done and trunc is False
 
 
-@pytest.mark.parametrize("family", ["point_robot", "cheetah_dir"])
+@pytest.mark.parametrize("family", ["point_robot", "cheetah_dir", "ml1_reach"])
 def test_time_limit_is_truncation(family):
     fam = envs.get_family(family)
     env = gym.make(fam.gym_id, task=0)
@@ -247,7 +248,10 @@ def test_determinism_under_seed(family):
 
     a, b, c = roll(7), roll(7), roll(8)
     np.testing.assert_array_equal(a, b)
-    assert a.shape != c.shape or not np.array_equal(a, c)
+    if family in envs.ML1_FAMILIES:  # Meta-World resets draw nothing once the task is set
+        np.testing.assert_array_equal(a, c)
+    else:
+        assert a.shape != c.shape or not np.array_equal(a, c)
 
 
 # ------------------------------------------------------------ hopper/walker parameters matter
@@ -270,7 +274,7 @@ def test_params_applied_and_change_dynamics(family):
 
 # ---------------------------------------------------------- vectorised equals single-env stepping
 @pytest.mark.parametrize("family,steps", [("point_robot", 45), ("cheetah_vel", 210),
-                                          ("hopper_params", 120)])
+                                          ("hopper_params", 120), ("ml1_push", 505)])
 def test_vec_equals_single(family, steps):
     fam = envs.get_family(family)
     ids = [0, 13, 7] if fam.n_tasks == 20 else [0, 1]
@@ -395,7 +399,7 @@ def test_cli_table_rows_are_the_split(capsys):
     assert f"goal=[{goal[0]:.3f}, {goal[1]:.3f}]" in rows[0]
 
 
-@pytest.mark.parametrize("family", ["point_robot", "hopper_params"])
+@pytest.mark.parametrize("family", ["point_robot", "hopper_params", "ml1_pick_place"])
 def test_vec_state_snapshot_continues_identically(family):
     fam = envs.get_family(family)
     acts = np.random.default_rng(0).uniform(-1, 1, (60, 3, fam.act_dim))
@@ -412,3 +416,49 @@ def test_vec_state_snapshot_continues_identically(family):
     for u, v in zip(rest_a, rest_b):
         for p, q in zip(u, v):
             np.testing.assert_array_equal(p, q)
+
+
+# ------------------------------------------------------------------------- Meta-World ML1
+ML1 = list(envs.ML1_FAMILIES)
+
+
+def test_ml1_goals_are_reproducible_distinct_and_split_40_10():
+    # a fresh process draws the same 50 goals (ML1's seed-1337 draw, not this process' state)
+    code = f"import envs, json; print(json.dumps([envs.get_family(f).tasks for f in {ML1}]))"
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
+                         text=True, check=True).stdout.splitlines()[-1]
+    assert json.loads(out) == [envs.get_family(f).tasks for f in ML1]
+    for f in ML1:
+        fam = envs.get_family(f)
+        assert fam.n_tasks == 50 and fam.train_ids == list(range(40))
+        assert fam.test_ids == list(range(40, 50))
+        vecs = np.array([t["rand_vec"] for t in fam.tasks])
+        assert len(np.unique(vecs, axis=0)) == 50
+        goals = envs.ml1_goals(f, range(50))
+        # no test goal repeats a training goal
+        dist = np.linalg.norm(goals[40:, None] - goals[None, :40], axis=-1)
+        assert dist.min() > 1e-3, f
+    assert envs.task_codes("ml1_push").shape == (50, 6)
+
+
+@pytest.mark.parametrize("family", ML1)
+def test_ml1_goal_is_hidden_and_success_reported(family):
+    venv = envs.TaskVecEnv(family, [3, 44], seed=0)
+    obs, _ = venv.reset()
+    np.testing.assert_array_equal(obs[:, 36:39], 0.0)
+    obs, r, term, trunc, info = venv.step(np.zeros((2, 4)))
+    np.testing.assert_array_equal(obs[:, 36:39], 0.0)
+    assert info["success"].shape == (2,) and set(info["success"]) <= {0.0, 1.0}
+    assert not term.any() and not trunc.any()
+    # the goal the observation hides is each task's own
+    assert not np.allclose(*envs.ml1_goals(family, [3, 44]))
+
+
+@pytest.mark.parametrize("family", ML1)
+def test_ml1_scripted_experts_succeed_without_noise(family):
+    import collect
+    tasks = [0, 7, 19, 33, 41, 48]
+    res = collect.rollout(family, tasks, collect.scripted_policy(family, tasks, 0.0, 0), 1, 0)
+    assert res.success.shape == (6, 1) and res.success.mean() >= 5 / 6, res.success.ravel()
+    rand = collect.rollout(family, tasks, collect.random_policy(4, 0), 1, 0)
+    assert res.returns.mean() > rand.returns.mean() + 1000

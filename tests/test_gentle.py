@@ -251,9 +251,9 @@ def test_one_shot_uses_zero_prior(tiny_data):
     cfg, fam, data, _ = setup(tiny_data)
     probe = ZeroPriorProbe()
     d = data["eval_test"]
-    r = gentle.evaluate(probe, "point_robot", d.task_ids, "one_shot", data["norm"], d, 0, "cpu",
-                        episodes=2)
-    assert r.shape == (10,)
+    r, success = gentle.evaluate(probe, "point_robot", d.task_ids, "one_shot", data["norm"], d,
+                                 0, "cpu", episodes=2)
+    assert r.shape == (10,) and success is None  # point_robot reports no success
     collect_calls = probe.seen[:20]   # online_context = 20 transitions, z = 0, stochastic
     assert all((z == 0).all() and not det for z, det in collect_calls)
     assert all((z == 0.5).all() and det for z, det in probe.seen[20:])
@@ -625,3 +625,25 @@ def test_seed_changes_results_and_evaluation_leaves_the_training_stream(tiny_dat
     state = torch.get_rng_state()
     gentle.evaluate_all(agent, cfg, data, seed=100)
     assert torch.equal(torch.get_rng_state(), state)
+
+
+@pytest.mark.slow
+def test_ml1_scripted_data_and_a_run_report_success(tmp_path):
+    """Meta-World ML1 end to end: scripted expert data (one episode per task here), then a
+    short GENTLE run whose final.json has success rates beside the returns."""
+    cfg = collect.CollectConfig(env="ml1_reach", data_dir=str(tmp_path), kinds="expert",
+                                n_trajectories=1)
+    collect.build_datasets(cfg)
+    ds = collect.load_dataset("ml1_reach", "expert", tmp_path)
+    assert len(ds) == 50 * 500 and ds.arrays["truncated"].sum() == 50
+    assert not ds.arrays["terminated"].any()
+    np.testing.assert_array_equal(ds.arrays["obs"][:, 36:39], 0.0)   # the goal stays hidden
+    assert np.mean(ds.meta["dataset_success"]) >= 0.8
+    assert np.mean(ds.meta["dataset_return"]) > np.mean(ds.meta["random_return"]) + 1000
+    final = gentle.train(gentle.make_config(env="ml1_reach", data_dir=str(tmp_path),
+                                            out_dir=str(tmp_path / "runs"), relabel=False,
+                                            **{**TINY, "iterations": 2, "eval_every": 2}))
+    for k in gentle.SUCCESS:
+        assert 0.0 <= final[k] <= 1.0 and len(final["per_task"][k]) == (40 if "train" in k
+                                                                          else 10)
+    assert all(np.isfinite(final[k]) for k in gentle.HEADLINE)
