@@ -829,8 +829,11 @@ def train_experts(cfg: CollectConfig) -> Path:
     if ckpt_path.exists():
         ck = torch.load(ckpt_path, weights_only=False)
         if ck["key"] != key:
+            why = " (--continue-experts starts a new run in that folder)" \
+                if cfg.continue_experts else ""
             raise bk.UserError(f"{ckpt_path} was written with other settings "
-                             f"({ck['key']}); use another --data-dir or delete {run}")
+                               f"({ck['key']}){why}; use another --data-dir, or move or delete "
+                               f"{run}")
         if ck["step"] >= sac_cfg.steps:
             summarize(ck["history"])
             return run
@@ -969,6 +972,15 @@ def load_history(run: Path) -> dict:
     return torch.load(run / "ckpt.pt", weights_only=False)["history"]
 
 
+def collected(cfg: CollectConfig, kind: str, source: dict) -> bool:
+    """Whether <data_dir>/<env>/<kind> exists and was collected with these settings."""
+    npz, side = dataset_paths(cfg.data_dir, cfg.env, kind)
+    try:
+        return npz.exists() and json.loads(side.read_text()).get("source") == source
+    except (OSError, ValueError):
+        return False
+
+
 def make_datasets(cfg: CollectConfig, run: Path) -> list[Path]:
     """expert / medium / mixed by rollouts of the snapshots in `run` (a SAC run folder or a
     committed experts folder)."""
@@ -978,15 +990,11 @@ def make_datasets(cfg: CollectConfig, run: Path) -> list[Path]:
     n_traj = cfg.n_trajectories or fam.defaults.n_trajectories
     written = []
     for kind in cfg.kinds.split(","):
-        npz, side = dataset_paths(cfg.data_dir, cfg.env, kind)
+        npz = dataset_paths(cfg.data_dir, cfg.env, kind)[0]
         meta_key = {"sac_run": _run_key(cfg, sac_cfg), "n_trajectories": n_traj}
-        if npz.exists() and side.exists():
-            try:
-                if json.loads(side.read_text()).get("source") == meta_key:
-                    written.append(npz)
-                    continue  # already collected with these settings
-            except ValueError:
-                pass
+        if collected(cfg, kind, meta_key):
+            written.append(npz)
+            continue
         picks = choose_checkpoints(history, kind)
         n_parts = len(picks[0])
         share = [n_traj // n_parts + (i < n_traj % n_parts) for i in range(n_parts)]
@@ -1091,18 +1099,14 @@ def scripted_datasets(cfg: CollectConfig) -> list[Path]:
     tasks = list(range(fam.n_tasks))
     probe, written = None, []
     for kind in cfg.kinds.split(","):
-        npz, side = dataset_paths(cfg.data_dir, cfg.env, kind)
+        npz = dataset_paths(cfg.data_dir, cfg.env, kind)[0]
         key = {"expert": "scripted", "policy": SCRIPTED[cfg.env], "kind": kind,
                "seed": cfg.seed, "n_trajectories": n_traj,
                "noise": {"expert": EXPERT_NOISE, "grid": NOISE_GRID, "mixed": MIXED_NOISE}}
         key = json.loads(json.dumps(key))  # tuples as lists, as the sidecar reads back
-        if npz.exists() and side.exists():
-            try:
-                if json.loads(side.read_text()).get("source") == key:
-                    written.append(npz)
-                    continue  # already collected with these settings
-            except ValueError:
-                pass
+        if collected(cfg, kind, key):
+            written.append(npz)
+            continue
         if probe is None or (kind == "medium" and EXPERT_NOISE not in probe):
             probe = scripted_probe(cfg.env, cfg.seed, grid=kind == "medium")
         noise = scripted_noise(probe, kind)

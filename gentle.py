@@ -938,10 +938,10 @@ def evaluate(agent, family: str, task_ids, protocol: str, norm, offline: TaskDat
     all tasks stepped together. Success (ML1 only): the episode reached the goal at some step
     (`info["success"]` at any step), averaged over the task's episodes.
 
-    Per task, `episodes` episodes (official: 600 env steps, i.e. 30 for point_robot and 3 for
-    the 200-step families) with a deterministic policy. Before each episode, max_steps context
-    transitions are appended to the task's context, which accumulates over its episodes, and z
-    is inferred from all of it.
+    Per task, `episodes` episodes (official: 600 env steps, i.e. 30 for point_robot, 3 for
+    the 200-step families; 1 for ML1's 500-step episodes) with a deterministic policy. Before
+    each episode, max_steps context transitions are appended to the task's context, which
+    accumulates over its episodes, and z is inferred from all of it.
       given-context: the transitions are drawn i.i.d. from the task's offline expert data.
       one-shot:      the meta-policy first collects online_context transitions per task with
                      z = 0 (the prior) and stochastic actions; each episode then appends as many
