@@ -1059,7 +1059,7 @@ def scripted_policy(family: str, task_ids, noise, seed: int):
         full[:, 36:39] = goals
         with warnings.catch_warnings():  # "Constant(s) may be too high": clipped, as intended
             warnings.filterwarnings("ignore", "Constant", UserWarning, "metaworld.policies")
-            a = np.stack([pi.get_action(o) for o in full])
+            a = np.stack([pi.get_action(o) for o in full])  # the policies take one obs
         return np.clip(a + std * rng.standard_normal(a.shape), -1.0, 1.0)
     return act
 
