@@ -1037,8 +1037,8 @@ SCRIPTED = {"ml1_reach": "SawyerReachV3Policy", "ml1_push": "SawyerPushV3Policy"
 # Gaussian action noise (std; actions then clipped to [-1, 1]). expert: the scripted policy with
 # little noise. medium: per task, the level of NOISE_GRID whose probe return is nearest the
 # midpoint of the uniform-random and the expert return (the SAC medium's definition, noise in
-# place of training time). mixed: equal shares of MIXED_NOISE, from expert to near-random (the
-# SAC mixed's 5 snapshots along training).
+# place of training time). mixed: equal shares of MIXED_NOISE, from the expert's noise to heavy
+# noise (the SAC mixed's 5 snapshots along training).
 EXPERT_NOISE = 0.1
 NOISE_GRID = (0.1, 0.2, 0.3, 0.5, 0.7, 1.0, 1.5, 2.0, 3.0)
 MIXED_NOISE = (0.1, 0.3, 0.7, 1.5, 3.0)
@@ -1107,8 +1107,8 @@ def scripted_datasets(cfg: CollectConfig) -> list[Path]:
         if collected(cfg, kind, key):
             written.append(npz)
             continue
-        if probe is None or (kind == "medium" and EXPERT_NOISE not in probe):
-            probe = scripted_probe(cfg.env, cfg.seed, grid=kind == "medium")
+        if probe is None:  # once: the noise grid only when medium is asked for
+            probe = scripted_probe(cfg.env, cfg.seed, grid="medium" in cfg.kinds.split(","))
         noise = scripted_noise(probe, kind)
         n_parts = len(noise[0])
         share = [n_traj // n_parts + (i < n_traj % n_parts) for i in range(n_parts)]
