@@ -181,6 +181,16 @@ def cli(cls, argv=None, description: str = "", checks=None, presets=None):
 
 
 # ---------------------------------------------------------------------------------------------
+# Budgets (--budget): iterations E of Alg. 2 at the official 400 gradient steps each
+# ---------------------------------------------------------------------------------------------
+# paper: the official 500 x 400 = 200k gradient steps. cpu: the MuJoCo schedule read off the
+# cheetah_vel curves of GENTLE and FOCAL (docs/mujoco.md), short enough that one run ends
+# within 2.5 h on one thread of a 2-core CPU. The schedule is part of a run's settings: plots.py
+# counts each family at its documented budget and never pools runs of different budgets.
+BUDGETS = {"paper": 500, "cpu": 50}  # cpu: provisional (fits one thread), until the curves end
+
+
+# ---------------------------------------------------------------------------------------------
 # Run folders: config.json, metrics.csv, ckpt.pt, final.json
 # ---------------------------------------------------------------------------------------------
 def run_dir(out_dir, env: str, algo: str, tag: str, seed: int) -> Path:

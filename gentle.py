@@ -113,8 +113,11 @@ class Data:
 @dataclass
 class Schedule:
     """Schedule and batches (official: 500 iterations x 400 gradient steps)."""
-    iterations: int = 500
-    """E in Alg. 2: relabeling rounds"""
+    budget: Annotated[str, tyro.conf.arg(help="sets --iterations: " + ", ".join(
+        f"{name} {n} ({n * 400 // 1000}k gradient steps)" for name, n in bk.BUDGETS.items()) +
+        "; paper = official, cpu = the MuJoCo CPU schedule (docs/mujoco.md)")] = "paper"
+    iterations: int = 0
+    """E in Alg. 2: relabeling rounds (0: --budget's)"""
     steps_per_iter: int = 400
     """S in Alg. 2: gradient steps per iteration"""
     meta_batch: Annotated[int, family_default("tasks per gradient step", "meta_batch")] = 0
@@ -257,6 +260,15 @@ def resolve_shared(cfg: Shared, quick: dict) -> Shared:
     """Fill the shared family defaults (envs.FamilyDefaults) and the --quick preset; check every
     shared field. Idempotent. Raises ValueError naming the bad value and what is allowed."""
     fam = envs.get_family(cfg.run.env)
+    budget = cfg.schedule.budget
+    if budget not in bk.BUDGETS:
+        raise ValueError(f"--budget {budget!r}: choose one of {', '.join(bk.BUDGETS)}")
+    if cfg.run.quick and budget != "paper":
+        raise ValueError(f"--quick has its own budget ({quick['iterations']} iterations); "
+                         f"drop --budget {budget} or --quick")
+    if budget != "paper" and cfg.schedule.iterations not in (0, bk.BUDGETS[budget]):
+        raise ValueError(f"--budget {budget} sets iterations={bk.BUDGETS[budget]}; drop "
+                         f"--budget to choose --iterations yourself")
     if cfg.run.quick:
         default = bk.flat(type(cfg)())
         now = bk.flat(cfg)
@@ -268,7 +280,8 @@ def resolve_shared(cfg: Shared, quick: dict) -> Shared:
             cfg = bk.replace(cfg, data_dir="data/quick")
     d = fam.defaults
     n_train = len(fam.train_ids)
-    cfg = bk.replace(cfg, meta_batch=cfg.schedule.meta_batch or d.meta_batch,
+    cfg = bk.replace(cfg, iterations=cfg.schedule.iterations or bk.BUDGETS[budget],
+                     meta_batch=cfg.schedule.meta_batch or d.meta_batch,
                      hidden=cfg.nets.hidden or d.net_size, latent=cfg.nets.latent or d.latent_dim,
                      discount=cfg.td3.discount or d.discount,
                      n_train_tasks=cfg.data.n_train_tasks or n_train,
@@ -1131,6 +1144,10 @@ def get_dynamics(cfg: Config, fam, data: TaskData) -> Dynamics:
 
 
 RESUME_FREE = ("threads", "bench")  # settings a run may be resumed with changed
+# ... and the schedule's length: with a constant learning rate a run of E iterations is the
+# prefix of a longer one, so a checkpoint at or before iteration E continues (or ends) as one
+PREFIX_FREE = ("budget", "iterations")
+POOL_FIELDS = ("pool_init", "pool_refill_tasks", "pool_refill")  # used by --real-context pool
 
 
 def train(cfg: Shared, make=None, resolve_fn=None) -> dict:
@@ -1166,13 +1183,21 @@ def train(cfg: Shared, make=None, resolve_fn=None) -> dict:
         ck = torch.load(ckpt_path, map_location=device, weights_only=False)
         # a field the checkpoint lacks (added later) counts at its default, resolved here
         added = {k: v for k, v in bk.flat(type(cfg)()).items() if k not in ck["config"]}
-        free = RESUME_FREE + (() if pool else ("pool_init", "pool_refill_tasks", "pool_refill"))
+        free = RESUME_FREE + PREFIX_FREE + (() if pool else POOL_FIELDS)
         differ = bk.config_mismatch(ck["config"], resolved, free,
                                     bk.flat((resolve_fn or resolve)(bk.replace(cfg, **added))))
         if differ:
             raise bk.UserError(f"{ckpt_path} was written with another configuration ("
                                f"{', '.join(differ)} differ); use another --tag or --out-dir, "
                                f"or delete {out}")
+        if ck["iteration"] > cfg.schedule.iterations:
+            raise bk.UserError(f"{ckpt_path} is at iteration {ck['iteration']}, past this "
+                               f"run's {cfg.schedule.iterations}; use another --tag or "
+                               f"--out-dir, or a longer --budget / --iterations")
+        if ck["config"].get("iterations") != cfg.schedule.iterations:
+            bk.save_json(out / "config.json", resolved)  # the run is now this long, and the
+            for name in ("final.json", "z_test.npz"):    # shorter run's outputs are redone
+                (out / name).unlink(missing_ok=True)
         agent.load_state_dict(ck["agent"])
         if pool is not None:
             pool.load_state_dict(ck["pool"])

@@ -25,8 +25,10 @@ Rules (the same for every table and figure):
   * A run belongs to a cell by its config.json, never by its tag: algorithm, family and the
     ablation fields (objective, relabel, policy_relabel, ratio, n_train_tasks, context_data;
     ratio and policy_relabel do not exist without relabeling; the baselines have neither).
-  * Only finished runs of the paper's budget count: iterations x steps_per_iter == --steps
-    (200000, official 500 x 400) and final.json at that many gradient steps. Everything else is
+  * Only finished runs of the family's documented budget count (--budget documented:
+    point_robot at the paper's 500 x 400 = 200k gradient steps, the MuJoCo and ML1 families at
+    the CPU schedule `--budget cpu`, docs/mujoco.md; bookkeeping.BUDGETS): iterations x
+    steps_per_iter == that many and final.json at that many gradient steps. Everything else is
     listed under "Not counted" with its reason, never averaged in.
   * Within one family and algorithm, the counted runs must agree on every other setting that
     changes results (all config fields except seed, tag, device, threads, out_dir, data_dir,
@@ -59,6 +61,7 @@ from pathlib import Path
 
 import numpy as np
 
+import bookkeeping as bk
 import envs
 
 
@@ -69,7 +72,7 @@ import envs
 class PlotConfig:
     root: str = "results"           # run outputs: <root>/<env>/<algo>/<tag>/seed<k>/
     out: str = ""                   # tables -> <out>/tables, figures -> <out>/figures ("": root)
-    steps: int = 200_000            # the budget a run must have to count (official 500 x 400)
+    budget: str = "documented"      # the budget a run must have to count (BUDGET_CHOICES)
     tsne_seed: int = 0              # the seed whose z_test.npz is drawn (else the lowest one)
     tsne_per_task: int = 400        # z vectors per test task (Sec. 5.3: 400)
     tsne_perplexity: float = 30.0   # sklearn's default; capped below the number of points
@@ -87,7 +90,10 @@ def parse_args(argv=None) -> PlotConfig:
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--root", default=d.root, help="folder of run outputs")
     p.add_argument("--out", default=d.out, help="output folder (default: --root)")
-    p.add_argument("--steps", type=int, default=d.steps, help="gradient steps a run needs to count")
+    p.add_argument("--budget", default=d.budget, choices=BUDGET_CHOICES,
+                   help="the budget a run needs to count: documented (point_robot: paper, the "
+                        "MuJoCo and ML1 families: cpu), or paper / cpu for every family; "
+                        "--commands prints it as gentle.py's --budget")
     p.add_argument("--tsne-seed", type=int, default=d.tsne_seed, help="seed of the run drawn")
     p.add_argument("--tsne-per-task", type=int, default=d.tsne_per_task,
                    help="z vectors per test task (paper: 400; fewer is faster)")
@@ -124,8 +130,8 @@ def parse_args(argv=None) -> PlotConfig:
         if not cfg.collect and not Path(cfg.root).is_dir():
             p.error(f"--root {cfg.root}: no such folder (run outputs are expected there; "
                     f"copy finished runs with --collect runs, or pass --root runs)")
-    if min(cfg.steps, cfg.tsne_per_task) <= 0 or cfg.tsne_perplexity <= 0:
-        p.error("--steps, --tsne-per-task and --tsne-perplexity must be positive")
+    if cfg.tsne_per_task <= 0 or cfg.tsne_perplexity <= 0:
+        p.error("--tsne-per-task and --tsne-perplexity must be positive")
     return cfg
 
 
@@ -295,7 +301,8 @@ GENTLE_ONLY = ("objective", "recon_weight", "relabel", "policy_relabel", "relabe
                "dyn_batch", "dyn_patience", "dyn_max_epochs")
 # (data_dir is where the datasets lie, not which: final.json's `data` hash names those.)
 RUN_FIELDS = ("seed", "tag", "device", "out_dir", "data_dir", "data_source", "minari_dir",
-              "threads", "bench", "quick", "eval_every", "iterations", "steps_per_iter")
+              "threads", "bench", "quick", "eval_every", "budget", "iterations",
+              "steps_per_iter")
 
 
 def run_cell_key(cfg: dict) -> tuple:
@@ -320,7 +327,7 @@ class Variant:
     def key(self, env: str) -> tuple:
         return cell_key(env, self.algo, **dict(self.fields))
 
-    def command(self, env: str, seed: int) -> str:
+    def command(self, env: str, seed: int, budget: str = "documented") -> str:
         """The training command; the tag names the configuration (not the table), so a run
         shared by several tables is one command and one run directory."""
         over = {k: v for k, v in self.fields if family_defaults(env)[k] != v}
@@ -334,7 +341,9 @@ class Variant:
                 tag.append({"objective": "", "ratio": "ratio", "n_train_tasks": "tasks",
                             "context_data": "ctx_"}[k] + str(v).replace(":", "-"))
         script = "gentle.py" if self.algo == "gentle" else f"baselines.py --algo {self.algo}"
+        b = budget_of(env, budget)
         return " ".join([f"python {script} --env {env} --seed {seed}", *flags,
+                         *([f"--budget {b}"] if b != "paper" else []),
                          *([GRID_SETTINGS[self.algo]] if self.algo in GRID_SETTINGS else []),
                          f"--tag {'_'.join(tag) or 'paper'}"])
 
@@ -362,6 +371,34 @@ GRIDS = {
     "tasks": ([ABLATION_ENV], lambda env: [V("gentle", n_train_tasks=n) for n in TASK_COUNTS]),
     "ml1": (ML1_GRID, lambda env: [V(a) for a in METHODS]),
 }
+
+
+# ---------------------------------------------------------------------------------------------
+# Budgets: which schedule a family's runs must have to count
+# ---------------------------------------------------------------------------------------------
+# point_robot was reproduced at the paper's budget; the MuJoCo and ML1 families run the CPU
+# schedule (docs/mujoco.md). Runs at another budget are listed, never pooled.
+DOCUMENTED_BUDGET = {"point_robot": "paper"}  # every other family: "cpu"
+BUDGET_CHOICES = ("documented", *bk.BUDGETS)
+STEPS_PER_ITER = 400  # gentle.py's default (official)
+
+
+def budget_of(env: str, budget: str = "documented") -> str:
+    """The --budget name a family's runs must have: `budget`, or the documented one."""
+    return DOCUMENTED_BUDGET.get(env, "cpu") if budget == "documented" else budget
+
+
+def budget_steps(env: str, budget: str = "documented") -> int:
+    return bk.BUDGETS[budget_of(env, budget)] * STEPS_PER_ITER
+
+
+def budget_text(budget: str = "documented") -> str:
+    """What the tables' captions say is counted."""
+    if budget != "documented":
+        return f"{budget_steps('point_robot', budget)} gradient steps (`--budget {budget}`)"
+    return (f"the documented budget: Point-Robot {budget_steps('point_robot')} gradient steps "
+            f"(the paper's, `--budget paper`), the MuJoCo and ML1 families "
+            f"{budget_steps('ant_dir')} (`--budget cpu`, docs/mujoco.md)")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -440,11 +477,12 @@ def budget_problem(run: Run, steps: int) -> str | None:
     return None
 
 
-def classify(runs: list[Run], steps: int) -> dict[tuple, list[Run]]:
-    """Set run.reason for every run that does not count; cell key -> counted runs."""
+def classify(runs: list[Run], steps_of) -> dict[tuple, list[Run]]:
+    """Set run.reason for every run that does not count; cell key -> counted runs.
+    `steps_of(env)`: the gradient steps a run of that family must have."""
     for r in runs:
         if r.reason is None:
-            r.reason = budget_problem(r, steps)
+            r.reason = budget_problem(r, steps_of(r.config["env"]))
     groups = defaultdict(list)  # (env, algo) -> full, finished runs
     for r in runs:
         if r.reason is None:
@@ -525,12 +563,12 @@ def md_table(header: list, rows: list) -> str:
     return "\n".join(lines + ["| " + " | ".join(map(str, r)) + " |" for r in rows])
 
 
-def caption(steps: int, paper: str | None,
+def caption(counted: str, paper: str | None,
             stat: str = "mean ± sample standard deviation (ddof=1) over seeds") -> str:
     """`paper`: what the "paper" columns hold (None: the table has none)."""
     return (f"Return of the last checkpoint (final.json): {stat}, n = number of seeds. "
             f"Counted: finished runs of exactly "
-            f"{steps} gradient steps, one per seed, with the settings shared by the other runs "
+            f"{counted}, one per seed, with the settings shared by the other runs "
             f"of their family and algorithm (tables/runs.md); `{MISSING}` = no such run." +
             ("" if paper is None else f" \"paper\" = {paper} (8 seeds; n/a: not reported there)."))
 
@@ -548,7 +586,7 @@ def split_rows(envs_: list):
     return [(e, s) for s in SPLITS for e in envs_ if s == "train" or has_test_split(e)]
 
 
-def table1(cells, runs, steps, ci: bool = False) -> str:
+def table1(cells, runs, counted, ci: bool = False) -> str:
     """Table 1; `ci`: each cell the mean with a 95 % stratified-bootstrap interval over the
     seeds' per-task returns (tables/table1_ci.md) instead of mean ± std."""
     cell = ci_text if ci else cell_text
@@ -558,7 +596,7 @@ def table1(cells, runs, steps, ci: bool = False) -> str:
             f"would show]") if ci else "mean ± sample standard deviation (ddof=1) over seeds"
     out = ["# Table 1: FOCAL, CORRO, BOReL and GENTLE on all families" +
            (", bootstrap intervals" if ci else ""), "",
-           caption(steps, "the paper's Table 1", stat) + " Cheetah-Dir has no separate test "
+           caption(counted, "the paper's Table 1", stat) + " Cheetah-Dir has no separate test "
            "tasks (train = test = {0, 1}), so it has a train row only, as in the paper."]
     keys = set()
     for protocol in PROTOCOLS:
@@ -581,7 +619,7 @@ def table1(cells, runs, steps, ci: bool = False) -> str:
     return "\n".join(out + ["", not_counted(runs, keys), ""])
 
 
-def table3(cells, runs, steps) -> str:
+def table3(cells, runs, counted) -> str:
     header = ["Environment", "Task set"]
     for v in TABLE3_VARIANTS:
         header += [TABLE3_NAMES[v], "paper"]
@@ -595,7 +633,7 @@ def table3(cells, runs, steps) -> str:
         rows.append(row)
     return "\n".join([
         "# Table 3: GENTLE variants, one-shot protocol", "",
-        caption(steps, "the paper's Table 3") + " Config fields: GENTLE-Contrastive = "
+        caption(counted, "the paper's Table 3") + " Config fields: GENTLE-Contrastive = "
         "`objective: contrastive`; w/o Relabel = `relabel: false`; w/o PolicyRelabel = "
         "`policy_relabel: false`; GENTLE = the defaults (the same runs as Table 1's GENTLE).",
         "", md_table(header, rows), "", not_counted(runs, keys), ""])
@@ -609,9 +647,9 @@ def ablation_envs(cells, variants_of) -> list:
         cells.get(v.key(e)) for v in variants_of(e) if v.key(e) not in default(e))]
 
 
-def table4(cells, runs, steps) -> str:
+def table4(cells, runs, counted) -> str:
     out = ["# Table 4: context data of the encoder (expert / medium / mixed), one-shot", "",
-           caption(steps, "the paper's Table 4 (Ant-Dir only)") + " `context_data` sets the "
+           caption(counted, "the paper's Table 4 (Ant-Dir only)") + " `context_data` sets the "
            "encoder's data only; the policy always learns from the expert data. Expert = the "
            "same runs as Table 1."]
     keys = set()
@@ -634,10 +672,10 @@ def table4(cells, runs, steps) -> str:
     return "\n".join(out + ["", not_counted(runs, keys), ""])
 
 
-def ablation_table(cells, runs, steps, grid: str, title: str, label: str) -> str:
+def ablation_table(cells, runs, counted, grid: str, title: str, label: str) -> str:
     """The final values behind the ratio / training-tasks figures (the paper has no table)."""
     out = [f"# {title}, one-shot protocol (the numbers behind figures/{grid}_<env>.png)", "",
-           caption(steps, "no numbers: the paper shows this ablation as a figure only")]
+           caption(counted, "no numbers: the paper shows this ablation as a figure only")]
     keys = set()
     for env in ablation_envs(cells, GRIDS[grid][1]):
         rows = []
@@ -659,7 +697,7 @@ def quick_table(runs: list[Run]) -> str:
     QUICK_STEPS. GENTLE's preset has relabeling off, so its column is the w/o-relabel
     configuration. No paper numbers: the paper has no such budget."""
     runs = [replace(r) for r in runs if r.config and r.config.get("quick")]
-    cells = classify(runs, QUICK_STEPS)
+    cells = classify(runs, lambda env: QUICK_STEPS)
     variant = {a: V(a, relabel=False) if a == "gentle" else V(a) for a in METHODS}
     out = ["# The --quick preset on every family (not a paper table)", "",
            f"Return of the last checkpoint of `--quick` runs ({QUICK_STEPS} gradient steps, "
@@ -679,11 +717,11 @@ def quick_table(runs: list[Run]) -> str:
     return "\n".join(out + ["", not_counted(runs, keys), ""])
 
 
-def ml1_table(cells, runs, steps) -> str:
+def ml1_table(cells, runs, counted) -> str:
     """Meta-World ML1 (beyond the paper): per protocol and task set, each method's success
     rate (info["success"] at any step of the episode) and return, beside CTMRL's GENTLE."""
     out = ["# Meta-World ML1 (beyond the paper): success rate and return", "",
-           caption(steps, None) + " Each method has two columns: the success rate (the share "
+           caption(counted, None) + " Each method has two columns: the success rate (the share "
            "of tasks whose episode reached `info[\"success\"]` at any step; mean ± std over "
            "seeds as the returns) and the return. Train = goals 0-39 of `ML1(skill, "
            "seed=1337).train_tasks`, test = goals 40-49 (docs/metaworld.md). The CTMRL "
@@ -710,7 +748,7 @@ def ml1_table(cells, runs, steps) -> str:
     return "\n".join(out + ["", not_counted(runs, keys), ""])
 
 
-def runs_table(runs: list[Run], steps: int) -> str:
+def runs_table(runs: list[Run], counted: str) -> str:
     member = defaultdict(list)  # cell key -> grids that use it
     for grid, (fams, variants_of) in GRIDS.items():
         for env in (ML1 if set(fams) <= set(ML1) else FAMILIES):
@@ -726,7 +764,7 @@ def runs_table(runs: list[Run], steps: int) -> str:
                      (r.config.get("algo") or "gentle") if r.config else "?",
                      r.config.get("seed", "?") if r.config else "?", steps_done, status])
     return "\n".join([f"# Every run found ({len(runs)})", "",
-                      f"Counted: finished, {steps} gradient steps, the settings of the other runs "
+                      f"Counted: finished, {counted}, the settings of the other runs "
                       f"of its family and algorithm, one per configuration and seed.", "",
                       md_table(["run", "env", "algo", "seed", "steps", "status"], rows), ""])
 
@@ -902,10 +940,10 @@ def fig_tasks(cells, env: str, path: Path, written: list):
 # --commands and --collect
 # ---------------------------------------------------------------------------------------------
 def grid_commands(names: list, seeds: list, envs_: list | None, run_args: str = "",
-                  done: dict | None = None) -> list:
-    """One command per run, in order family -> variant -> seed; a run several grids share
-    appears once. `done` (cell key -> counted runs, from `classify`): leave out the runs that
-    already count (--missing)."""
+                  done: dict | None = None, budget: str = "documented") -> list:
+    """One command per run, in order family -> variant -> seed, at the family's `budget`; a
+    run several grids share appears once. `done` (cell key -> counted runs, from `classify`):
+    leave out the runs that already count (--missing)."""
     lines = []
     for name in (list(GRIDS) if "all" in names else names):
         fams, variants_of = GRIDS[name]
@@ -918,7 +956,8 @@ def grid_commands(names: list, seeds: list, envs_: list | None, run_args: str = 
                 have = {r.seed for r in (done or {}).get(v.key(env), [])}
                 for s in seeds:
                     if s not in have:
-                        lines.append(v.command(env, s) + (f" {run_args}" if run_args else ""))
+                        lines.append(v.command(env, s, budget) +
+                                     (f" {run_args}" if run_args else ""))
     return list(dict.fromkeys(lines))
 
 
@@ -951,20 +990,21 @@ def make_all(cfg: PlotConfig) -> dict:
     root = Path(cfg.root)
     out = Path(cfg.out or cfg.root)
     runs = load_runs(root)
-    quick = quick_table(runs)  # before classify marks the runs for the paper's budget
-    cells = classify(runs, cfg.steps)
+    quick = quick_table(runs)  # before classify marks the runs for the documented budget
+    cells = classify(runs, lambda env: budget_steps(env, cfg.budget))
+    counted = budget_text(cfg.budget)
     tables = {
-        "table1": table1(cells, runs, cfg.steps),
-        "table1_ci": table1(cells, runs, cfg.steps, ci=True),
-        "table3": table3(cells, runs, cfg.steps),
-        "table4": table4(cells, runs, cfg.steps),
-        "ratio": ablation_table(cells, runs, cfg.steps, "ratio", "K1:K2 sampling ratio, GENTLE",
+        "table1": table1(cells, runs, counted),
+        "table1_ci": table1(cells, runs, counted, ci=True),
+        "table3": table3(cells, runs, counted),
+        "table4": table4(cells, runs, counted),
+        "ratio": ablation_table(cells, runs, counted, "ratio", "K1:K2 sampling ratio, GENTLE",
                                 "ratio"),
-        "tasks": ablation_table(cells, runs, cfg.steps, "tasks", "Number of training tasks, "
+        "tasks": ablation_table(cells, runs, counted, "tasks", "Number of training tasks, "
                                 "GENTLE (test tasks unchanged)", "n_train_tasks"),
-        "ml1": ml1_table(cells, runs, cfg.steps),
+        "ml1": ml1_table(cells, runs, counted),
         "quick": quick,
-        "runs": runs_table(runs, cfg.steps),
+        "runs": runs_table(runs, counted),
     }
     (out / "tables").mkdir(parents=True, exist_ok=True)
     written_tables = []
@@ -991,8 +1031,8 @@ def make_all(cfg: PlotConfig) -> dict:
             elif env == ABLATION_ENV:
                 skipped.append(f"{grid}_{env}.png (no counted run)")
     n_counted = sum(r.reason is None for r in runs)
-    print(f"[plots] {root}: {len(runs)} runs found, {n_counted} counted ({cfg.steps} gradient "
-          f"steps, finished); the others are listed with their reason in tables/runs.md")
+    print(f"[plots] {root}: {len(runs)} runs found, {n_counted} counted (finished, at "
+          f"{counted}); the others are listed with their reason in tables/runs.md")
     for p in written_tables + figs:
         print(f"[plots] wrote {p}")
     for s in skipped:
@@ -1006,11 +1046,12 @@ def main(argv=None) -> int:
         if argv is None:  # a pipe closed early (`| head`) ends the listing quietly
             import signal
             signal.signal(signal.SIGPIPE, signal.SIG_DFL)
-        done = classify(load_runs(Path(cfg.root)), cfg.steps) if cfg.missing else None
+        done = classify(load_runs(Path(cfg.root)), lambda env: budget_steps(env, cfg.budget)) \
+            if cfg.missing else None
         try:
             lines = grid_commands(cfg.commands, parse_seeds(cfg.seeds),
                                   [e for e in cfg.envs.split(",") if e] or None, cfg.run_args,
-                                  done)
+                                  done, cfg.budget)
         except ValueError as e:
             print(f"plots.py: error: {e}", file=sys.stderr)
             return 2

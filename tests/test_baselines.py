@@ -335,11 +335,17 @@ def test_encoder_pretrain_lowers_its_loss_then_freezes(sac_data, algo):
     (["--algo", "corro", "--corro-negs", "0"], "--corro-negs 0: must be positive"),
     (["--algo", "focal", "--lr", "-1"], "--lr -1.0: must be positive"),
     (["--algo", "focal", "--quick", "--iterations", "5"], "--quick sets iterations=30"),
+    (["--algo", "corro", "--budget", "cpu", "--iterations", "5"], "--budget cpu sets iterations"),
 ])
 def test_cli_errors(args, msg, tmp_path, capsys):
     code, err = run_main(baselines.main, ["--data-dir", str(tmp_path / "d"), *args], capsys)
     assert code == 2 and msg in err and len(err.strip().splitlines()) == 1, err
     assert not (tmp_path / "d").exists()
+
+
+def test_budget_is_shared_with_gentle():
+    cfg = baselines.resolve(baselines.make_config(algo="focal", env="ant_dir", budget="cpu"))
+    assert cfg.schedule.iterations == bk.BUDGETS["cpu"]
 
 
 def test_cli_smoke_subprocess():

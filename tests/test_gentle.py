@@ -348,6 +348,18 @@ def test_end_to_end_outputs_and_resume(tiny_data, tmp_path, monkeypatch):
     rows_b = (tmp_path / "b/point_robot/gentle/default/seed0/metrics.csv").read_text()
     strip_times = lambda lines: [r.rsplit(",", 2)[0] for r in lines]  # noqa: E731
     assert strip_times(rows_b.strip().splitlines()[1:]) == strip_times(rows[1:])
+    # the schedule's length may change on resume: a 2-iteration run, extended to 4, is the
+    # 4-iteration run (a prefix: constant learning rate); a checkpoint past the end is refused
+    kw_c = {**kw, "out_dir": str(tmp_path / "c"), "iterations": 2}
+    run_c = tmp_path / "c/point_robot/gentle/default/seed0"
+    short = gentle.train(gentle.make_config(**kw_c))
+    assert short["grad_steps"] == 20 and short != final
+    assert json.loads((run_c / "config.json").read_text())["iterations"] == 2
+    assert gentle.train(gentle.make_config(**{**kw_c, "iterations": 4})) == final
+    assert json.loads((run_c / "config.json").read_text())["iterations"] == 4
+    assert np.array_equal(np.load(run_c / "z_test.npz")["z"], z["z"])  # redone at 4
+    with pytest.raises(ValueError, match="is at iteration 4, past this run's 2"):
+        gentle.train(gentle.make_config(**kw_c))
 
 
 @pytest.mark.slow
@@ -368,6 +380,16 @@ def test_official_probing_and_pool_run_and_resume(tiny_data, tmp_path, monkeypat
     base = gentle.train(gentle.make_config(out_dir=str(tmp_path / "c"), data_dir=str(tiny_data),
                                            **TINY))
     assert base["given_context_test"] != final["given_context_test"]
+
+
+def test_budget_sets_the_iterations():
+    """--budget paper (default): 500 iterations; cpu: bookkeeping.BUDGETS; --iterations alone
+    overrides the paper budget; resolve stays idempotent."""
+    sched = lambda **kw: gentle.resolve(gentle.make_config(env="cheetah_vel", **kw))  # noqa
+    assert sched().schedule.iterations == 500 and sched(iterations=7).schedule.iterations == 7
+    cpu = sched(budget="cpu")
+    assert (cpu.schedule.iterations, cpu.schedule.steps_per_iter) == (bk.BUDGETS["cpu"], 400)
+    assert gentle.resolve(cpu) == cpu
 
 
 @pytest.mark.parametrize("args,msg", [
@@ -392,6 +414,10 @@ def test_official_probing_and_pool_run_and_resume(tiny_data, tmp_path, monkeypat
     (["--real-context", "buffer"], "--real-context 'buffer': choose one of dataset, pool"),
     (["--pool-init", "-5"], "--pool-init -5: must be positive"),
     (["--data-source", "hdf5"], "--data-source 'hdf5': choose npz or minari"),
+    (["--budget", "gpu"], "--budget 'gpu': choose one of paper, cpu"),
+    (["--budget", "cpu", "--iterations", "7"], f"--budget cpu sets iterations="
+                                               f"{bk.BUDGETS['cpu']}; drop --budget"),
+    (["--quick", "--budget", "cpu"], "--quick has its own budget (30 iterations)"),
 ])
 def test_cli_errors(args, msg, tmp_path, capsys):
     """Every bad value ends at once (before any data is read or collected) in one line, exit 2."""

@@ -17,7 +17,10 @@ HEADLINE = ("given_context_train", "given_context_test", "one_shot_train", "one_
 
 
 def resolved(env="point_robot", algo="gentle", **over) -> dict:
-    """config.json as gentle.py / baselines.py write it (their own resolve, no training)."""
+    """config.json as gentle.py / baselines.py write it (their own resolve, no training), at
+    the family's documented budget unless told otherwise."""
+    if not over.get("quick"):
+        over.setdefault("budget", plots.budget_of(env))
     if algo == "gentle":
         return bk.flat(gentle.resolve(gentle.make_config(env=env, **over)))
     return bk.flat(baselines.resolve(baselines.make_config(env=env, algo=algo, **over)))
@@ -83,6 +86,7 @@ def made(tmp_path_factory):
     write_run(root, resolved(seed=0, relabel=False, policy_relabel=False), -7.0, tag="norel")
     write_run(root, resolved("ant_dir", seed=0), 300.0, tag="paper")
     write_run(root, resolved("ant_dir", seed=0, n_train_tasks=4), 200.0, tag="tasks4")
+    write_run(root, resolved("ant_dir", seed=1, budget="paper"), 900.0, tag="paper200k")
     drawn = {}  # figure name -> [(axes title, [(label, x, y) per line], n scatter sets)]
     save = plots.save
 
@@ -165,6 +169,25 @@ def test_short_unfinished_differing_and_duplicate_runs_are_not_counted(made):
         assert not reason("runs", run).startswith("counted")
     assert "counted: ratio, table1, table3, table4, tasks" in \
         row(t["runs"], "`point_robot/gentle/paper/seed0`")[-1]
+
+
+def test_each_family_counts_at_its_documented_budget(made, tmp_path):
+    """point_robot at the paper's 200k steps, ant_dir at the CPU schedule: an ant_dir run of
+    200k steps is listed, not pooled; `--budget paper` counts it and drops the CPU runs."""
+    root, _, t = made
+    cpu = plots.budget_steps("ant_dir")
+    assert plots.budget_steps("point_robot") == 200_000 and cpu == bk.BUDGETS["cpu"] * 400
+    assert row(t["runs"], "`ant_dir/gentle/paper200k/seed1`")[-1] == \
+        f"budget 200000 gradient steps (500 x 400), not {cpu}"
+    assert row(t["table1"], "Ant-Dir", "Train")[8] == "300.00 (n=1)"  # the CPU-schedule seed 0
+    assert f"Ant-Dir {cpu}" not in t["table1"] and f"families {cpu} (`--budget cpu`" in t["table1"]
+    out = plots.make_all(plots.PlotConfig(root=str(root), out=str(tmp_path), budget="paper",
+                                          tsne_per_task=6, tsne_perplexity=5))
+    paper = {p.stem: p.read_text() for p in out["tables"]}
+    assert row(paper["table1"], "Ant-Dir", "Train")[8] == "900.00 (n=1)"
+    assert row(paper["runs"], "`ant_dir/gentle/paper/seed0`")[-1].startswith(
+        f"budget {cpu} gradient steps")
+    assert row(paper["table1"], "Point-Robot", "Train")[8].endswith("(n=3)")  # unchanged
 
 
 def test_quick_table_counts_only_quick_runs_at_the_preset_budget(made):
@@ -296,6 +319,7 @@ def test_commands_options(capsys):
     assert sorted((c["algo"] if "algo" in c else "gentle", c["seed"]) for c in cfgs) == sorted(
         (a, s) for a in plots.METHODS for s in (0, 1, 2, 7))
     assert all(c["env"] == "ant_dir" and c["threads"] == 1 for c in cfgs)
+    assert all(c["budget"] == "cpu" and c["iterations"] == bk.BUDGETS["cpu"] for c in cfgs)
     assert all(c["encoder_pretrain"] == (2000 if c.get("algo") == "borel" else 0)
                for c in cfgs if "algo" in c)
     plots.main(["--commands", "table3", "--seeds", "1", "--envs", "point_robot"])
@@ -306,6 +330,10 @@ def test_commands_options(capsys):
     assert set(got) == set(plots.TABLE3_VARIANTS) and len(runs) == 4
     tags = [argv[argv.index("--tag") + 1] for _, argv in runs]
     assert len(set(tags)) == 4 and all(c["seed"] == 0 for c, _ in runs)
+    assert all(c["iterations"] == 500 and "--budget" not in argv for c, argv in runs)
+    plots.main(["--commands", "table1", "--seeds", "1", "--envs", "ant_dir", "--budget", "paper"])
+    assert all(parsed(line)[0]["iterations"] == 500 for line in capsys.readouterr().out.split("\n")
+               if line)
 
 
 @pytest.mark.parametrize("argv,words", [
@@ -362,7 +390,7 @@ def test_baseline_runs_from_before_the_config_split_pool_with_new_ones(tmp_path)
     write_run(tmp_path, old, 3.0, tag="old")
     write_run(tmp_path, {**resolved(algo="focal", seed=2), "lr": 1e-3}, 5.0, tag="other")
     runs = plots.load_runs(tmp_path)
-    plots.classify(runs, 200_000)
+    plots.classify(runs, lambda env: 200_000)
     reasons = {r.path.parts[2]: r.reason for r in runs}
     assert reasons["new"] is None and reasons["old"] is None
     assert "lr=0.001" in reasons["other"]  # a shared setting that differs still splits them
@@ -382,7 +410,7 @@ def test_official_probing_and_pool_runs_stand_apart_and_old_configs_pool_with_ne
     write_run(tmp_path, resolved(seed=3, probing="official"), 4.0, tag="probing")
     write_run(tmp_path, resolved(seed=4, real_context="pool"), 5.0, tag="pool")
     runs = plots.load_runs(tmp_path)
-    plots.classify(runs, 200_000)
+    plots.classify(runs, lambda env: 200_000)
     reasons = {r.path.parts[2]: r.reason for r in runs}
     assert reasons["new"] is None and reasons["old"] is None and reasons["minari"] is None
     assert "probing='official'" in reasons["probing"]
