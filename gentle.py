@@ -1143,7 +1143,9 @@ def get_dynamics(cfg: Config, fam, data: TaskData) -> Dynamics:
     return model
 
 
-RESUME_FREE = ("threads", "bench")  # settings a run may be resumed with changed
+# settings a run may be resumed with changed: speed, and where it is (a run folder copied
+# under another tag resumes there); evaluation runs on its own RNG stream (evaluate_all)
+RESUME_FREE = ("threads", "bench", "tag", "out_dir", "eval_every")
 # ... and the schedule's length: with a constant learning rate a run of E iterations is the
 # prefix of a longer one, so a checkpoint at or before iteration E continues (or ends) as one
 PREFIX_FREE = ("budget", "iterations")
@@ -1195,9 +1197,9 @@ def train(cfg: Shared, make=None, resolve_fn=None) -> dict:
                                f"run's {cfg.schedule.iterations}; use another --tag or "
                                f"--out-dir, or a longer --budget / --iterations")
         if ck["config"].get("iterations") != cfg.schedule.iterations:
-            bk.save_json(out / "config.json", resolved)  # the run is now this long, and the
-            for name in ("final.json", "z_test.npz"):    # shorter run's outputs are redone
+            for name in ("final.json", "z_test.npz"):  # the other length's outputs are redone
                 (out / name).unlink(missing_ok=True)
+        bk.save_json(out / "config.json", resolved)  # the settings it now runs with
         agent.load_state_dict(ck["agent"])
         if pool is not None:
             pool.load_state_dict(ck["pool"])

@@ -6,13 +6,16 @@ figures behind docs/baselines.md's CORRO discussion). For each run directory (wi
              distance between task centroids;
   z use      on the training tasks' expert data: mean |pi(s, z) - a_data| and min Q(s, pi, z)
              with the task's own z, another task's z and z = 0, and Q of the data's actions;
-  goal probe (point_robot) R^2 on the test tasks of a linear map z -> goal fitted on the
-             training tasks (z from 256 expert transitions);
+  task probe R^2 on the test tasks of a linear map z -> the task's parameters fitted on the
+             training tasks (z from 256 expert transitions; the parameters as
+             envs.task_codes gives them: point_robot's goal, cheetah_vel's speed, ant_dir's
+             (cos, sin) of the angle, hopper / walker's log-multipliers);
   negatives  (CORRO with the CVAE) how far the CVAE's negative rewards fall from the anchor's
              reward, and, on point_robot, how far the true rewards of the other training tasks
              at the same (s, a) do (r = -||s' - goal||).
 
     python bench/probe_representations.py runs/point_robot/corro/TAG/seed0 [more run dirs]
+    python bench/probe_representations.py runs/.../seed0/ckpt_it50.pt  (a checkpoint file)
 """
 import argparse
 import sys
@@ -28,7 +31,8 @@ import gentle  # noqa: E402
 
 
 def load_run(run: Path):
-    ck = torch.load(run / "ckpt.pt", map_location="cpu", weights_only=False)
+    ck = torch.load(run if run.is_file() else run / "ckpt.pt", map_location="cpu",
+                    weights_only=False)
     algo = ck["config"].get("algo") or "gentle"
     C, resolve, make = (gentle.Config, gentle.resolve, gentle.make_agent) if algo == "gentle" \
         else (baselines.BaselineConfig, baselines.resolve, baselines.make_agent)
@@ -52,7 +56,9 @@ def probe(run: Path, n: int = 2000):
     def z_of(C):  # z of every training task from C random expert transitions -> [T, m]
         return agent.infer_z(gentle.context_of(d.gather(rows, d.index(rows, C)), use_next))
 
-    print(f"{run} ({agent.algo}, {cfg.run.env}, {T} training tasks)")
+    it = torch.load(run if run.is_file() else run / "ckpt.pt", map_location="cpu",
+                    weights_only=False)["iteration"]
+    print(f"{run} ({agent.algo}, {cfg.run.env}, {T} training tasks, iteration {it})")
     for C in (fam.max_steps, cfg.schedule.context):
         zs = torch.stack([z_of(C) for _ in range(200)], 1)                   # [T, 200, m]
         within = zs.var(1).sum(-1).mean().sqrt()
@@ -61,18 +67,19 @@ def probe(run: Path, n: int = 2000):
         print(f"  z spread, C={C}: within-task {within:.3f}, between centroids {between:.3f}"
               f" (ratio {within / between:.3f}), mean |z| {cent.norm(dim=-1).mean():.3f}")
     z = z_of(cfg.schedule.context)                                           # [T, m]
-    if cfg.run.env == "point_robot":  # is the goal a linear function of z, beyond the train tasks?
+    if set(data["eval_test"].task_ids) - set(d.task_ids):
+        # are the task's parameters a linear function of z, beyond the training tasks?
         dt = data["eval_test"]
         rt = torch.arange(len(dt.task_ids))
         ctx_t = dt.gather(rt, dt.index(rt, cfg.schedule.context))
         z_test = agent.infer_z(gentle.context_of(ctx_t, use_next))
-        goal = lambda ids: torch.tensor([fam.tasks[t]["goal"] for t in ids])  # noqa: E731
+        codes = torch.as_tensor(envs.task_codes(cfg.run.env))               # [n_tasks, d]
         ones = lambda x: torch.cat([x, torch.ones(len(x), 1)], 1)  # noqa: E731
-        w = torch.linalg.lstsq(ones(z), goal(d.task_ids)).solution           # [m+1, 2]
-        g = goal(dt.task_ids)
+        w = torch.linalg.lstsq(ones(z), codes[d.task_ids]).solution          # [m+1, d]
+        g = codes[dt.task_ids]
         r2 = 1 - ((ones(z_test) @ w - g) ** 2).sum() / ((g - g.mean(0)) ** 2).sum()
-        print(f"  goal probe: linear z -> goal fitted on the {T} training tasks, R^2 on the "
-              f"{len(dt.task_ids)} test tasks {r2:.3f}")
+        print(f"  task probe: linear z -> task parameters fitted on the {T} training tasks, "
+              f"R^2 on the {len(dt.task_ids)} test tasks {r2:.3f}")
     b = d.sample(rows, n)
     expand = lambda zz: zz[:, None].expand(-1, n, -1)  # noqa: E731
     for name, zz in (("own z", z), ("other task's z", z.roll(1, 0)),
@@ -106,6 +113,7 @@ if __name__ == "__main__":
     torch.set_num_threads(1)
     torch.manual_seed(0)
     for r in p.parse_args().runs:
-        if not (r / "ckpt.pt").exists():
-            sys.exit(f"{r}: no ckpt.pt (a run directory under runs/<env>/<algo>/<tag>/seed<k>)")
+        if not (r.is_file() or (r / "ckpt.pt").exists()):
+            sys.exit(f"{r}: no ckpt.pt (a run directory under runs/<env>/<algo>/<tag>/seed<k>, "
+                     f"or a checkpoint file)")
         probe(r)

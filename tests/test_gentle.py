@@ -360,6 +360,11 @@ def test_end_to_end_outputs_and_resume(tiny_data, tmp_path, monkeypatch):
     assert np.array_equal(np.load(run_c / "z_test.npz")["z"], z["z"])  # redone at 4
     with pytest.raises(ValueError, match="is at iteration 4, past this run's 2"):
         gentle.train(gentle.make_config(**kw_c))
+    # a run folder copied under another tag resumes there, with its evaluations redone
+    shutil.copytree(run_c, tmp_path / "c/point_robot/gentle/moved/seed0")
+    (tmp_path / "c/point_robot/gentle/moved/seed0/final.json").unlink()
+    moved = gentle.train(gentle.make_config(**{**kw_c, "iterations": 4, "tag": "moved"}))
+    assert moved == {**final, "tag": "moved"}
 
 
 @pytest.mark.slow
