@@ -183,11 +183,12 @@ def cli(cls, argv=None, description: str = "", checks=None, presets=None):
 # ---------------------------------------------------------------------------------------------
 # Budgets (--budget): iterations E of Alg. 2 at the official 400 gradient steps each
 # ---------------------------------------------------------------------------------------------
-# paper: the official 500 x 400 = 200k gradient steps. cpu: the MuJoCo schedule read off the
-# cheetah_vel curves of GENTLE and FOCAL (docs/mujoco.md), short enough that one run ends
-# within 2.5 h on one thread of a 2-core CPU. The schedule is part of a run's settings: plots.py
-# counts each family at its documented budget and never pools runs of different budgets.
-BUDGETS = {"paper": 500, "cpu": 50}  # cpu: provisional (fits one thread), until the curves end
+# paper: the official 500 x 400 = 200k gradient steps. cpu: 100 x 400 = 40k, the MuJoCo
+# schedule read off the cheetah_vel curves of GENTLE and FOCAL (docs/mujoco.md): the shortest
+# whose four returns lie within one paper std of the last evaluation of a run as long as 2.5 h
+# allow on a 2-core CPU (two threads, one job at a time). The schedule is part of a run's
+# settings: plots.py counts each family at its documented budget, never pooling budgets.
+BUDGETS = {"paper": 500, "cpu": 100}
 
 
 # ---------------------------------------------------------------------------------------------
