@@ -436,7 +436,7 @@ def rollout(family: str, task_ids, policy, n_episodes: int, seed: int,
     done_eps = np.zeros(n, dtype=np.int64)
     ep_ret, ep_succ = np.zeros(n), np.zeros(n)
     returns, success = np.zeros((n, n_episodes)), np.zeros((n, n_episodes))
-    buf = [[] for _ in range(n)]
+    steps = []  # per env step: the recorded tasks' rows, batched (few Python objects)
     while done_eps.min() < n_episodes:
         act = policy(obs)
         next_obs, rew, term, trunc, info = venv.step(act)
@@ -444,9 +444,9 @@ def rollout(family: str, task_ids, policy, n_episodes: int, seed: int,
         ep_ret += rew
         ep_succ = np.maximum(ep_succ, info.get("success", 0.0))
         if record:
-            for k in np.flatnonzero(active):
-                buf[k].append((obs[k], act[k], rew[k], info["final_obs"][k], term[k], trunc[k],
-                               done_eps[k]))
+            k = np.flatnonzero(active)
+            steps.append((k, obs[k], act[k], rew[k], info["final_obs"][k], term[k], trunc[k],
+                          done_eps[k]))
         for k in np.flatnonzero((term | trunc) & active):
             returns[k, done_eps[k]] = ep_ret[k]
             success[k, done_eps[k]] = ep_succ[k]
@@ -457,15 +457,16 @@ def rollout(family: str, task_ids, policy, n_episodes: int, seed: int,
     success = success if venv.fam.has_success else None
     if not record:
         return Rollout(returns, None, success)
+    row_env, *cols = (np.concatenate(c) for c in zip(*steps))
     trans = []
-    for k, rows in enumerate(buf):
-        cols = list(zip(*rows))
-        trans.append({"obs": np.array(cols[0], np.float32), "act": np.array(cols[1], np.float32),
-                      "rew": np.array(cols[2], np.float32),
-                      "next_obs": np.array(cols[3], np.float32),
-                      "terminated": np.array(cols[4], bool), "truncated": np.array(cols[5], bool),
-                      "task": np.full(len(rows), venv.task_ids[k], np.int64),
-                      "episode": np.array(cols[6], np.int64)})
+    for k in range(n):
+        mine = row_env == k  # this task's rows, in time order
+        obs_k, act_k, rew_k, next_k, term_k, trunc_k, ep_k = (c[mine] for c in cols)
+        trans.append({"obs": obs_k.astype(np.float32), "act": act_k.astype(np.float32),
+                      "rew": rew_k.astype(np.float32), "next_obs": next_k.astype(np.float32),
+                      "terminated": term_k.astype(bool), "truncated": trunc_k.astype(bool),
+                      "task": np.full(int(mine.sum()), venv.task_ids[k], np.int64),
+                      "episode": ep_k.astype(np.int64)})
     return Rollout(returns, trans, success)
 
 
