@@ -189,6 +189,7 @@ def cli(cls, argv=None, description: str = "", checks=None, presets=None):
 # allow on a 2-core CPU (two threads, one job at a time). The schedule is part of a run's
 # settings: plots.py counts each family at its documented budget, never pooling budgets.
 BUDGETS = {"paper": 500, "cpu": 100}
+STEPS_PER_ITER = 400  # S in Alg. 2 (official), the default of every budget
 
 
 # ---------------------------------------------------------------------------------------------

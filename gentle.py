@@ -110,15 +110,19 @@ class Data:
     """pool: transitions a refilled task gets (official num_steps_prior)"""
 
 
+BUDGET_HELP = ("sets --iterations: " + ", ".join(
+    f"{name} {n} ({n * bk.STEPS_PER_ITER // 1000}k gradient steps)"
+    for name, n in bk.BUDGETS.items()) +
+    "; paper = official, cpu = the MuJoCo CPU schedule (docs/mujoco.md)")
+
+
 @dataclass
 class Schedule:
     """Schedule and batches (official: 500 iterations x 400 gradient steps)."""
-    budget: Annotated[str, tyro.conf.arg(help="sets --iterations: " + ", ".join(
-        f"{name} {n} ({n * 400 // 1000}k gradient steps)" for name, n in bk.BUDGETS.items()) +
-        "; paper = official, cpu = the MuJoCo CPU schedule (docs/mujoco.md)")] = "paper"
+    budget: Annotated[str, tyro.conf.arg(help=BUDGET_HELP)] = "paper"
     iterations: int = 0
     """E in Alg. 2: relabeling rounds (0: --budget's)"""
-    steps_per_iter: int = 400
+    steps_per_iter: int = bk.STEPS_PER_ITER
     """S in Alg. 2: gradient steps per iteration"""
     meta_batch: Annotated[int, family_default("tasks per gradient step", "meta_batch")] = 0
     batch: int = 256

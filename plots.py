@@ -380,7 +380,6 @@ GRIDS = {
 # schedule (docs/mujoco.md). Runs at another budget are listed, never pooled.
 DOCUMENTED_BUDGET = {"point_robot": "paper"}  # every other family: "cpu"
 BUDGET_CHOICES = ("documented", *bk.BUDGETS)
-STEPS_PER_ITER = 400  # gentle.py's default (official)
 
 
 def budget_of(env: str, budget: str = "documented") -> str:
@@ -389,7 +388,7 @@ def budget_of(env: str, budget: str = "documented") -> str:
 
 
 def budget_steps(env: str, budget: str = "documented") -> int:
-    return bk.BUDGETS[budget_of(env, budget)] * STEPS_PER_ITER
+    return bk.BUDGETS[budget_of(env, budget)] * bk.STEPS_PER_ITER
 
 
 def budget_text(budget: str = "documented") -> str:
