@@ -116,12 +116,13 @@ CPU_PRESETS: dict[str, dict] = {
     "point_robot": dict(hidden=64, batch=256, lr=1e-3, steps=24_000, seed_steps=1000,
                         capacity=24_000, eval_every=1000, eval_episodes=10),
     # (rounds, replay capacity): hopper trained 100k rounds, then 100k more from those networks
-    # with a fresh 100k replay (--continue-experts --steps 200000)
+    # with a fresh 100k replay (--continue-experts --steps 200000); cheetah_dir one run of 400k
+    # rounds (200k, then resumed with --steps 400000: the same run)
     **{name: dict(hidden=256, batch=512, lr=3e-4, steps=steps, seed_steps=2000,
                   capacity=capacity, eval_every=10_000, eval_episodes=1, conditioned=True,
                   task_code="params", updates_per_round=1)
        for name, steps, capacity in (("cheetah_vel", 60_000, 60_000),
-                                     ("cheetah_dir", 200_000, 200_000),
+                                     ("cheetah_dir", 400_000, 200_000),
                                      ("ant_dir", 300_000, 300_000),
                                      ("hopper_params", 200_000, 100_000),
                                      ("walker_params", 300_000, 300_000))},
@@ -798,6 +799,13 @@ def check_config(cfg: CollectConfig):
         raise ValueError(f"--device {cfg.device!r}: use 'cpu' or 'cuda'")
 
 
+def _prefix_key(key: dict) -> dict:
+    """A run key without its length: nothing in SAC depends on the number of rounds (no
+    schedule; evaluations and checkpoints every eval_every), so a run of N rounds is the prefix
+    of one of M > N, and a checkpoint resumes under a longer --steps with its replay intact."""
+    return {**key, "sac": {k: v for k, v in key["sac"].items() if k != "steps"}}
+
+
 def _run_key(cfg: CollectConfig, sac: SACConfig) -> dict:
     """What a SAC run and its datasets are keyed by. The conditioned expert's fields appear only
     when it is on, so per-task runs and datasets written before they existed keep their key."""
@@ -810,7 +818,8 @@ def _run_key(cfg: CollectConfig, sac: SACConfig) -> dict:
 
 def train_experts(cfg: CollectConfig) -> Path:
     """Train one SAC expert per task (all tasks batched), or the task-conditioned one. Resumes
-    from `sac/ckpt.pt` when it exists; else, with `continue_experts`, starts from the committed
+    from `sac/ckpt.pt` when it exists, also under a longer --steps (`_prefix_key`: the replay
+    is kept, so the result is the longer run's); else, with `continue_experts`, starts from the committed
     experts' networks (`continue_from_experts`). Writes `sac/actor_step{N}.pt` snapshots with
     their evaluation returns at every evaluation, and returns the run folder."""
     fam = envs.get_family(cfg.env)
@@ -833,12 +842,15 @@ def train_experts(cfg: CollectConfig) -> Path:
     step, history = 0, {"step": [], "returns": [], "wall": []}
     if ckpt_path.exists():
         ck = torch.load(ckpt_path, weights_only=False)
-        if ck["key"] != key:
+        if _prefix_key(ck["key"]) != _prefix_key(key):
             why = " (--continue-experts starts a new run in that folder)" \
                 if cfg.continue_experts else ""
             raise bk.UserError(f"{ckpt_path} was written with other settings "
                                f"({ck['key']}){why}; use another --data-dir, or move or delete "
                                f"{run}")
+        if ck["step"] > sac_cfg.steps:
+            raise bk.UserError(f"{ckpt_path} is at round {ck['step']}, past --steps "
+                               f"{sac_cfg.steps}; ask for at least {ck['step']} rounds")
         if ck["step"] >= sac_cfg.steps:
             summarize(ck["history"])
             return run

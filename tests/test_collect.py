@@ -131,6 +131,26 @@ def test_rerun_with_other_settings_is_refused(tmp_path):
         collect.train_experts(tiny_cfg(tmp_path, steps=400))
 
 
+@pytest.mark.slow
+def test_longer_steps_resume_the_run_as_one_longer_run(tmp_path):
+    """A finished run asked for more rounds resumes from its checkpoint with its replay: the
+    result equals one run of the longer length (settings that --steps would rescale pinned);
+    a checkpoint past --steps is refused."""
+    sac = TINY + ",capacity=300,seed_steps=50,eval_every=60"
+    mk = lambda d, n: collect.CollectConfig(env="point_robot", data_dir=str(d),  # noqa: E731
+                                            steps=n, sac=sac, n_trajectories=5)
+    collect.train_experts(mk(tmp_path / "a", 600))
+    collect.train_experts(mk(tmp_path / "b", 300))
+    collect.train_experts(mk(tmp_path / "b", 600))
+    wa, wb = (torch.load(tmp_path / f"{x}/point_robot/sac/ckpt.pt", weights_only=False)
+              for x in "ab")
+    assert wb["step"] == 600 and wa["history"]["returns"] == wb["history"]["returns"]
+    for k, v in wa["agent"]["actor"].items():
+        torch.testing.assert_close(v, wb["agent"]["actor"][k], rtol=0, atol=0)
+    with pytest.raises(collect.bk.UserError, match="past --steps 540"):
+        collect.train_experts(mk(tmp_path / "b", 540))
+
+
 def test_choose_checkpoints():
     """Tasks that pick different snapshots for `medium`, and more snapshots than `mixed` uses."""
     steps = [100, 200, 300, 400, 500, 600, 700, 800]
