@@ -127,7 +127,7 @@ def test_interrupted_run_resumes_identically(tmp_path):
 def test_rerun_with_other_settings_is_refused(tmp_path):
     cfg = tiny_cfg(tmp_path, steps=300)
     collect.train_experts(cfg)
-    with pytest.raises(ValueError, match="other settings"):
+    with pytest.raises(ValueError, match="other settings"):  # --steps 400 rescales capacity
         collect.train_experts(tiny_cfg(tmp_path, steps=400))
 
 
