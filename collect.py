@@ -820,8 +820,8 @@ def train_experts(cfg: CollectConfig) -> Path:
     """Train one SAC expert per task (all tasks batched), or the task-conditioned one. Resumes
     from `sac/ckpt.pt` when it exists, also under a longer --steps (`_prefix_key`: the replay
     is kept, so the result is the longer run's); else, with `continue_experts`, starts from the
-    committed experts' networks (`continue_from_experts`). Writes `sac/actor_step{N}.pt` snapshots with
-    their evaluation returns at every evaluation, and returns the run folder."""
+    committed experts' networks (`continue_from_experts`). Writes `sac/actor_step{N}.pt`
+    snapshots with their evaluation returns at every evaluation, and returns the run folder."""
     fam = envs.get_family(cfg.env)
     sac_cfg = resolved_sac(cfg)
     run = Path(cfg.data_dir) / cfg.env / "sac"
