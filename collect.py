@@ -116,13 +116,13 @@ CPU_PRESETS: dict[str, dict] = {
     "point_robot": dict(hidden=64, batch=256, lr=1e-3, steps=24_000, seed_steps=1000,
                         capacity=24_000, eval_every=1000, eval_episodes=10),
     # (rounds, replay capacity): hopper trained 100k rounds, then 100k more from those networks
-    # with a fresh 100k replay (--continue-experts --steps 200000); cheetah_dir one run of 400k
-    # rounds (200k, then resumed with --steps 400000: the same run)
+    # with a fresh 100k replay (--continue-experts --steps 200000); cheetah_dir one run of 500k
+    # rounds (200k, then resumed with --steps 400000 and --steps 500000: the same run)
     **{name: dict(hidden=256, batch=512, lr=3e-4, steps=steps, seed_steps=2000,
                   capacity=capacity, eval_every=10_000, eval_episodes=1, conditioned=True,
                   task_code="params", updates_per_round=1)
        for name, steps, capacity in (("cheetah_vel", 60_000, 60_000),
-                                     ("cheetah_dir", 400_000, 200_000),
+                                     ("cheetah_dir", 500_000, 200_000),
                                      ("ant_dir", 300_000, 300_000),
                                      ("hopper_params", 200_000, 100_000),
                                      ("walker_params", 300_000, 300_000))},
@@ -171,7 +171,8 @@ class CollectConfig:
     experts_dir: str = ""           # committed experts ("": the repository's experts/)
     continue_experts: bool = False  # train on from experts/<env>/ (fresh replay) up to --steps
     export_minari: bool = False     # write the --kinds datasets as Minari datasets and exit
-    minari_dir: str = ""            # Minari's datasets folder ("": MINARI_DATASETS_PATH or ~/.minari/datasets)
+    # Minari's datasets folder ("": MINARI_DATASETS_PATH or ~/.minari/datasets)
+    minari_dir: str = ""
     threads: int = 0                # torch CPU threads (0: torch default)
     bench: bool = False             # print batched vs sequential SAC update rates and exit
 
@@ -699,7 +700,8 @@ def _load_minari(minari, fam: envs.Family, kind: str) -> Dataset:
                if minari_id(family, t, kind) not in local]
     if missing:
         more = f" (and {len(missing) - 1} more)" if len(missing) > 1 else ""
-        raise DatasetError(f"no Minari dataset {missing[0]}{more} under {os.environ.get('MINARI_DATASETS_PATH', '~/.minari/datasets')}; export it "
+        where = os.environ.get("MINARI_DATASETS_PATH", "~/.minari/datasets")
+        raise DatasetError(f"no Minari dataset {missing[0]}{more} under {where}; export it "
                            f"with `python collect.py --env {family} --export-minari`")
     parts, meta = [], None
     for t in range(fam.n_tasks):

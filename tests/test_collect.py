@@ -218,7 +218,8 @@ def test_dataset_errors(tmp_path):
     d2.mkdir()
     (d2 / "expert.npz").write_bytes(good)
     (d2 / "expert.json").write_text(json.dumps({**meta, "family": "cheetah_vel"}))
-    with pytest.raises(collect.DatasetError, match=r"'obs' has shape \(40, 2\), expected \(40, 20\)"):
+    with pytest.raises(collect.DatasetError,
+                       match=r"'obs' has shape \(40, 2\), expected \(40, 20\)"):
         collect.load_dataset("cheetah_vel", "expert", tmp_path)
     # non-finite and out-of-range values are refused at save time too
     bad = _fake()
@@ -464,8 +465,9 @@ def test_committed_experts_match_the_preset_and_rebuild_their_returns(family):
     se = spread * np.sqrt(1 / n_eps + 1 / n_rec)                      # s.e. of each difference
     diff = ret.mean(1) - recorded
     # thresholds: over 100 seeds (point_robot) and 15 (cheetah_vel) of the right experts the
-    # largest values seen were 3.1 and 6.3 (both point_robot; hopper_params not calibrated); on cheetah_vel a reversed task code gives 345 and
-    # 406, the snapshot one evaluation before the final one 14 and 26
+    # largest values seen were 3.1 and 6.3 (both point_robot; the other families not
+    # calibrated); on cheetah_vel a reversed task code gives 345 and 406, the snapshot one
+    # evaluation before the final one 14 and 26
     assert abs(diff.mean()) <= 5 * np.sqrt((se ** 2).sum()) / fam.n_tasks, (diff, se)
     assert (np.abs(diff) <= 8 * se).all(), (diff, se)               # no task far off
 
