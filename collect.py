@@ -118,7 +118,7 @@ CPU_PRESETS: dict[str, dict] = {
     # (rounds, replay capacity): hopper trained 100k rounds, then 100k more from those networks
     # with a fresh 100k replay (--continue-experts --steps 200000); cheetah_dir one run of 500k
     # rounds (200k, then resumed with --steps 400000 and --steps 500000: the same run);
-    # walker_params one run of 750k rounds (300k, then resumed with --steps 450000, 600000, 750000)
+    # walker_params one run of 900k rounds (300k, then resumed in parts of 150k up to 900k)
     **{name: dict(hidden=256, batch=512, lr=3e-4, steps=steps, seed_steps=2000,
                   capacity=capacity, eval_every=10_000, eval_episodes=1, conditioned=True,
                   task_code="params", updates_per_round=1)
@@ -126,7 +126,7 @@ CPU_PRESETS: dict[str, dict] = {
                                      ("cheetah_dir", 500_000, 200_000),
                                      ("ant_dir", 300_000, 300_000),
                                      ("hopper_params", 200_000, 100_000),
-                                     ("walker_params", 750_000, 300_000))},
+                                     ("walker_params", 900_000, 300_000))},
 }
 
 
