@@ -799,10 +799,14 @@ def train_dynamics(data: TaskData, s: DynamicsSettings, hidden: int, fam,
     task_epochs = torch.zeros(T, dtype=torch.long, device=dev)  # the epoch each task stopped at
     for epoch in range(s.dyn_max_epochs):
         order = torch.argsort(torch.rand(T * E, n_tr, generator=gen), dim=1).to(dev)
-        shuffled = torch.gather(boot, 1, order)
+        # only the members of tasks still training are computed: a stopped task's snapshot is
+        # frozen, and members share no weights, so the others train exactly as with it
+        live = active.repeat_interleave(E).nonzero().squeeze(1)             # [E * active]
+        rows = None if len(live) == T * E else live
+        shuffled = torch.gather(boot, 1, order)[live]
         for i in range(0, n_tr, s.dyn_batch):
-            x, y = xy(task_of, shuffled[:, i:i + s.dyn_batch])
-            loss = ((model.members(x) - y) ** 2).mean((1, 2)).sum() + model.decay_loss()
+            x, y = xy(task_of[live], shuffled[:, i:i + s.dyn_batch])
+            loss = ((model.net(x, rows) - y) ** 2).mean((1, 2)).sum() + model.decay_loss()
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()

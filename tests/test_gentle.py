@@ -599,6 +599,33 @@ def test_dynamics_models_learn_each_tasks_reward_and_stop_early():
     torch.testing.assert_close(r[1], -truth, atol=0.3, rtol=0)
 
 
+def test_dynamics_compute_only_the_tasks_still_training(monkeypatch):
+    """A task that has stopped costs nothing more: each training batch goes through the members
+    of the tasks still active only, E x sum of the per-task stopping epochs in all."""
+    fam = envs.get_family("point_robot")
+    ds = gentle.synthetic_data("point_robot", n_per_task=800)
+    a = ds.arrays
+    noise = np.random.default_rng(1).normal(size=len(a["task"])).astype(np.float32)
+    a["rew"] = a["act"][:, 0] + a["obs"][:, 0] + (0.05 + 0.1 * (a["task"] % 3)) * noise
+    m = np.zeros(2, np.float32)
+    data = gentle.TaskData(ds, [0, 1, 2, 3], m, m + 1, torch.device("cpu"), True)
+    members = []
+    forward = collect.BatchedMLP.forward
+
+    def recording(self, x, rows=None):
+        if torch.is_grad_enabled():  # a training batch, not the holdout evaluation
+            members.append(x.shape[0])
+        return forward(self, x, rows)
+
+    monkeypatch.setattr(collect.BatchedMLP, "forward", recording)
+    s = gentle.DynamicsSettings(ensemble=3, dyn_patience=3, dyn_max_epochs=300)
+    model = gentle.train_dynamics(data, s, 32, fam, torch.Generator().manual_seed(0))
+    batches = -(-(800 - 160) // s.dyn_batch)  # training rows per task / batch size, rounded up
+    assert len(set(model.task_epochs)) > 1  # the tasks did stop at different epochs
+    assert len(members) == batches * model.epochs
+    assert sum(members) == batches * s.ensemble * sum(model.task_epochs)
+
+
 class RecordingProbe:
     """An agent for the protocols: z = 0.5, deterministic actions 0, stochastic ones random;
     records every context it is asked to encode."""
