@@ -316,6 +316,10 @@ def run_cell_key(cfg: dict) -> tuple:
 # Settings outside the cells that our reported runs use, so the grid reruns those (BOReL:
 # the official schedule, encoder pretrained then frozen; docs/baselines.md).
 GRID_SETTINGS = {"borel": "--encoder-pretrain 2000"}
+# The ratio figure draws return curves, pooled over the evaluation steps its runs share, and
+# the schedule is checked on a curve of GENTLE and FOCAL there: every run on its family
+# evaluates every 10 iterations (4k steps at --budget cpu, as the cheetah_vel schedule curves).
+CURVE_SETTINGS = {ABLATION_ENV: "--eval-every 10"}
 
 
 @dataclass(frozen=True)
@@ -345,6 +349,7 @@ class Variant:
         return " ".join([f"python {script} --env {env} --seed {seed}", *flags,
                          *([f"--budget {b}"] if b != "paper" else []),
                          *([GRID_SETTINGS[self.algo]] if self.algo in GRID_SETTINGS else []),
+                         *([CURVE_SETTINGS[env]] if env in CURVE_SETTINGS else []),
                          f"--tag {'_'.join(tag) or 'paper'}"])
 
 

@@ -322,6 +322,11 @@ def test_commands_options(capsys):
     assert all(c["budget"] == "cpu" and c["iterations"] == bk.BUDGETS["cpu"] for c in cfgs)
     assert all(c["encoder_pretrain"] == (2000 if c.get("algo") == "borel" else 0)
                for c in cfgs if "algo" in c)
+    # runs on the ratio figure's family evaluate every 10 iterations (its curves' steps)
+    assert all(c["eval_every"] == 10 for c in cfgs)
+    plots.main(["--commands", "table1", "--seeds", "1", "--envs", "cheetah_vel"])
+    assert all(parsed(line)[0]["eval_every"] == 25 for line in capsys.readouterr().out.split("\n")
+               if line)
     plots.main(["--commands", "table3", "--seeds", "1", "--envs", "point_robot"])
     runs = [parsed(line) for line in capsys.readouterr().out.splitlines()]
     got = {name: plots.run_cell_key(c) for c, _ in runs
