@@ -77,7 +77,7 @@ class PlotConfig:
     tsne_per_task: int = 400        # z vectors per test task (Sec. 5.3: 400)
     tsne_perplexity: float = 30.0   # sklearn's default; capped below the number of points
     commands: list = field(default_factory=list)  # grids to print commands for (GRIDS)
-    seeds: str = "8"                # --commands: N (seeds 0..N-1) or a list such as 0-3,7
+    seeds: str = "plan"             # --commands: plan (PLAN_SEEDS), N (seeds 0..N-1) or 0-3,7
     envs: str = ""                  # --commands: comma list of families ("": the grid's own)
     run_args: str = ""              # --commands: appended to every command, e.g. --device cuda
     missing: bool = False           # --commands: only runs not yet counted in root
@@ -101,7 +101,12 @@ def parse_args(argv=None) -> PlotConfig:
                    help="t-SNE perplexity (scikit-learn's default; capped below the points)")
     p.add_argument("--commands", nargs="+", default=[], metavar="GRID",
                    help=f"print one command per run of these grids: {', '.join(GRIDS)}, all")
-    p.add_argument("--seeds", default=d.seeds, help="N (seeds 0..N-1) or a list like 0-3,7")
+    p.add_argument("--seeds", default=d.seeds,
+                   help="plan: the documented grid's seeds per grid and budget (MuJoCo/ML1 at "
+                        "--budget cpu: 2 seeds, the ratio and training-task ablations seed 0 "
+                        "at 4, 6, 8 tasks; point_robot at the paper's budget: 3 seeds); or N "
+                        "(seeds 0..N-1, every grid and all of the paper's task counts) or a "
+                        "list like 0-3,7")
     p.add_argument("--envs", default=d.envs, help="comma list of families for --commands")
     p.add_argument("--run-args", default=d.run_args, help="appended to every printed command")
     p.add_argument("--missing", action="store_true",
@@ -113,7 +118,8 @@ def parse_args(argv=None) -> PlotConfig:
     if bad:
         p.error(f"--commands {' '.join(bad)}: unknown grid; choose from {', '.join(GRIDS)}, all")
     try:
-        parse_seeds(cfg.seeds)
+        if cfg.seeds != "plan":
+            parse_seeds(cfg.seeds)
     except ValueError as e:
         p.error(str(e))
     unknown = [e for e in filter(None, cfg.envs.split(",")) if e not in FAMILIES + ML1]
@@ -149,7 +155,8 @@ def parse_seeds(text: str) -> list[int]:
     except ValueError:
         seeds = []
     if not seeds:
-        raise ValueError(f"--seeds {text!r}: expected a count such as 8 or a list such as 0-3,7")
+        raise ValueError(f"--seeds {text!r}: expected plan, a count such as 8 or a list such "
+                         f"as 0-3,7")
     return list(dict.fromkeys(seeds))
 
 
@@ -376,6 +383,13 @@ GRIDS = {
     "tasks": ([ABLATION_ENV], lambda env: [V("gentle", n_train_tasks=n) for n in TASK_COUNTS]),
     "ml1": (ML1_GRID, lambda env: [V(a) for a in METHODS]),
 }
+# The documented grid (--seeds plan): seeds per grid at each budget. At the CPU schedule, the
+# MuJoCo issue's grid: 2 seeds per cell; the ratio and training-task ablations one seed beside
+# Table 1's (whose 1:3 and 10-task runs they share), at 4, 6 and 8 training tasks. At the
+# paper's budget, the 3 seeds of the point_robot reproduction (the paper has 8).
+PLAN_SEEDS = {"cpu": {"table1": 2, "table3": 2, "table4": 2, "ratio": 1, "tasks": 1, "ml1": 2},
+              "paper": dict.fromkeys(GRIDS, 3)}
+PLAN_TASK_COUNTS = {"cpu": (4, 6, 8, 10), "paper": TASK_COUNTS}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -943,11 +957,12 @@ def fig_tasks(cells, env: str, path: Path, written: list):
 # ---------------------------------------------------------------------------------------------
 # --commands and --collect
 # ---------------------------------------------------------------------------------------------
-def grid_commands(names: list, seeds: list, envs_: list | None, run_args: str = "",
+def grid_commands(names: list, seeds: list | None, envs_: list | None, run_args: str = "",
                   done: dict | None = None, budget: str = "documented") -> list:
     """One command per run, in order family -> variant -> seed, at the family's `budget`; a
-    run several grids share appears once. `done` (cell key -> counted runs, from `classify`):
-    leave out the runs that already count (--missing)."""
+    run several grids share appears once. `seeds` None: the documented plan's (PLAN_SEEDS,
+    PLAN_TASK_COUNTS). `done` (cell key -> counted runs, from `classify`): leave out the runs
+    that already count (--missing)."""
     lines = []
     for name in (list(GRIDS) if "all" in names else names):
         fams, variants_of = GRIDS[name]
@@ -956,9 +971,14 @@ def grid_commands(names: list, seeds: list, envs_: list | None, run_args: str = 
                 raise ValueError(f"--commands tasks: {env} has only "
                                  f"{len(envs.FAMILIES[env].train_ids)} training tasks "
                                  f"(the ablation needs {max(TASK_COUNTS)})")
-            for v in variants_of(env):
+            plan = budget_of(env, budget)
+            variants = variants_of(env)
+            if name == "tasks" and seeds is None:
+                variants = [v for v in variants
+                            if dict(v.fields)["n_train_tasks"] in PLAN_TASK_COUNTS[plan]]
+            for v in variants:
                 have = {r.seed for r in (done or {}).get(v.key(env), [])}
-                for s in seeds:
+                for s in (range(PLAN_SEEDS[plan][name]) if seeds is None else seeds):
                     if s not in have:
                         lines.append(v.command(env, s, budget) +
                                      (f" {run_args}" if run_args else ""))
@@ -1053,7 +1073,8 @@ def main(argv=None) -> int:
         done = classify(load_runs(Path(cfg.root)), lambda env: budget_steps(env, cfg.budget)) \
             if cfg.missing else None
         try:
-            lines = grid_commands(cfg.commands, parse_seeds(cfg.seeds),
+            lines = grid_commands(cfg.commands,
+                                  None if cfg.seeds == "plan" else parse_seeds(cfg.seeds),
                                   [e for e in cfg.envs.split(",") if e] or None, cfg.run_args,
                                   done, cfg.budget)
         except ValueError as e:

@@ -289,6 +289,29 @@ def test_commands_print_one_line_per_run_and_make_the_intended_cell(capsys, grid
     assert got == want
 
 
+def test_the_default_seeds_are_the_documented_plan(capsys):
+    """--seeds plan (the default): ant_dir's grid is the MuJoCo issue's 25 runs (Table 1 and
+    Table 4 at 2 seeds; the six other ratios and 4, 6, 8 training tasks at seed 0, since 1:3 and
+    10 tasks are Table 1's runs); point_robot, at the paper's budget, 3 seeds; --seeds N runs
+    every task count of the paper's figure."""
+    plots.main(["--commands", "table1", "ratio", "tasks", "table4", "--envs", "ant_dir"])
+    lines = capsys.readouterr().out.splitlines()
+    got = {(plots.run_cell_key(parsed(line)[0]), parsed(line)[0]["seed"]) for line in lines}
+    key = lambda algo, **f: plots.V(algo, **f).key("ant_dir")  # noqa: E731
+    want = {(key(a), s) for a in plots.METHODS for s in (0, 1)}
+    want |= {(key("gentle", ratio=r), 0) for r in ("1:0", "1:1", "1:6", "1:9", "1:12", "1:15")}
+    want |= {(key("gentle", n_train_tasks=n), 0) for n in (4, 6, 8)}
+    want |= {(key(a, context_data=k), s) for a in ("focal", "gentle") for k in ("medium", "mixed")
+             for s in (0, 1)}
+    assert len(lines) == len(got) == 25 and got == want
+    plots.main(["--commands", "table1", "--envs", "point_robot"])
+    assert sorted(parsed(line)[0]["seed"] for line in capsys.readouterr().out.splitlines()) == \
+        sorted([0, 1, 2] * len(plots.METHODS))
+    plots.main(["--commands", "tasks", "--envs", "ant_dir", "--seeds", "1"])
+    assert sorted(parsed(line)[0]["n_train_tasks"] for line in
+                  capsys.readouterr().out.splitlines()) == list(range(4, 11))
+
+
 def test_missing_prints_only_the_runs_that_do_not_count_yet(made, capsys):
     """--missing: a counted run (point_robot GENTLE seeds 0-2, FOCAL 0-1) drops out; an
     unfinished, differing or duplicate one does not make its seed count."""
