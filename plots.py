@@ -392,6 +392,32 @@ PLAN_SEEDS = {"cpu": {"table1": 2, "table3": 2, "table4": 2, "ratio": 1, "tasks"
 PLAN_TASK_COUNTS = {"cpu": (4, 6, 8, 10), "paper": TASK_COUNTS}
 
 
+def paper_stds(env: str, v: Variant) -> dict:
+    """final.json key -> the paper's std for this cell (Table 1; Table 4's one-shot columns)."""
+    if v.algo in PAPER_TABLE1_COLUMNS and v.key(env) == V(v.algo).key(env):
+        i = PAPER_TABLE1_COLUMNS.index(v.algo)
+        return {f"{p}_{s}": rows[env][i][1] for (p, s), rows in PAPER_TABLE1.items()
+                if env in rows}
+    kind, table = dict(v.fields).get("context_data"), PAPER_TABLE4.get(env, {})
+    if kind in PAPER_TABLE4_COLUMNS and (v.algo, "train") in table:
+        i = PAPER_TABLE4_COLUMNS.index(kind)
+        return {f"{ABLATION_PROTOCOL}_{s}": table[v.algo, s][i][1] for s in SPLITS}
+    return {}
+
+
+def plan_seeds(grid: str, env: str, v: Variant, budget: str, done: dict | None) -> range:
+    """The documented plan's seeds for one cell. At the CPU schedule a 2-seed cell gets a third
+    seed once its seeds 0 and 1 both count and differ by more than the paper's std on any
+    return the paper reports for it (the MuJoCo issue's rule 2d; needs `done`, --missing)."""
+    b = budget_of(env, budget)
+    n = PLAN_SEEDS[b][grid]
+    runs = {r.seed: r.final for r in (done or {}).get(v.key(env), [])}
+    if b == "cpu" and n == 2 and {0, 1} <= set(runs) and any(
+            abs(runs[0][k] - runs[1][k]) > std for k, std in paper_stds(env, v).items()):
+        n = 3
+    return range(n)
+
+
 # ---------------------------------------------------------------------------------------------
 # Budgets: which schedule a family's runs must have to count
 # ---------------------------------------------------------------------------------------------
@@ -960,7 +986,7 @@ def fig_tasks(cells, env: str, path: Path, written: list):
 def grid_commands(names: list, seeds: list | None, envs_: list | None, run_args: str = "",
                   done: dict | None = None, budget: str = "documented") -> list:
     """One command per run, in order family -> variant -> seed, at the family's `budget`; a
-    run several grids share appears once. `seeds` None: the documented plan's (PLAN_SEEDS,
+    run several grids share appears once. `seeds` None: the documented plan's (plan_seeds,
     PLAN_TASK_COUNTS). `done` (cell key -> counted runs, from `classify`): leave out the runs
     that already count (--missing)."""
     lines = []
@@ -978,7 +1004,7 @@ def grid_commands(names: list, seeds: list | None, envs_: list | None, run_args:
                             if dict(v.fields)["n_train_tasks"] in PLAN_TASK_COUNTS[plan]]
             for v in variants:
                 have = {r.seed for r in (done or {}).get(v.key(env), [])}
-                for s in (range(PLAN_SEEDS[plan][name]) if seeds is None else seeds):
+                for s in (plan_seeds(name, env, v, budget, done) if seeds is None else seeds):
                     if s not in have:
                         lines.append(v.command(env, s, budget) +
                                      (f" {run_args}" if run_args else ""))

@@ -312,6 +312,30 @@ def test_the_default_seeds_are_the_documented_plan(capsys):
                   capsys.readouterr().out.splitlines()) == list(range(4, 11))
 
 
+def test_the_plan_adds_a_third_seed_where_two_seeds_differ_by_more_than_the_papers_std(
+        tmp_path, capsys):
+    """Rule 2d of the MuJoCo issue: cheetah_vel FOCAL seeds 20 apart (paper stds 32-87) keep
+    2 seeds, 40 apart (one-shot train std 32.43) get seed 2; Table 4 cells by its one-shot
+    stds (ant_dir GENTLE medium: 50.18 / 85.40); a cell with one seed counted gets no third."""
+    def commands(*argv):
+        plots.main(["--root", str(tmp_path), "--missing", *argv])
+        return {(parsed(line)[0].get("algo", "gentle"), parsed(line)[0]["seed"])
+                for line in capsys.readouterr().out.splitlines()}
+    for s, v in enumerate((-200.0, -220.0)):
+        write_run(tmp_path, resolved("cheetah_vel", "focal", seed=s), v, tag="paper")
+    write_run(tmp_path, resolved("cheetah_vel", "borel", seed=0), -200.0, tag="paper")
+    assert commands("--commands", "table1", "--envs", "cheetah_vel") == \
+        {("corro", 0), ("corro", 1), ("borel", 1), ("gentle", 0), ("gentle", 1)}
+    write_run(tmp_path, resolved("cheetah_vel", "focal", seed=1), -240.0, tag="paper2")
+    (tmp_path / "cheetah_vel/focal/paper/seed1/final.json").unlink()  # seeds 0, 1: 40 apart
+    assert ("focal", 2) in commands("--commands", "table1", "--envs", "cheetah_vel")
+    for s, v in enumerate((500.0, 440.0)):
+        write_run(tmp_path, resolved("ant_dir", seed=s, context_data="medium"), v, tag="m")
+        write_run(tmp_path, resolved("ant_dir", seed=s, context_data="mixed"), v / 2, tag="x")
+    got = commands("--commands", "table4", "--envs", "ant_dir")
+    assert ("gentle", 2) in got and len([1 for a, s in got if a == "gentle" and s == 2]) == 1
+
+
 def test_missing_prints_only_the_runs_that_do_not_count_yet(made, capsys):
     """--missing: a counted run (point_robot GENTLE seeds 0-2, FOCAL 0-1) drops out; an
     unfinished, differing or duplicate one does not make its seed count."""
