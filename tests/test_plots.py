@@ -490,3 +490,22 @@ def test_ml1_table_gives_success_rate_and_return_per_method(tmp_path, capsys):
     lines = capsys.readouterr().out.split("\n")
     assert sum("--env ml1_reach" in ln for ln in lines) == sum("--env ml1_push" in ln
                                                                 for ln in lines) == 8
+
+
+def test_schedule_check_finds_the_shortest_evaluation_within_one_paper_std(tmp_path, capsys):
+    """bench/schedule_check.py (the CPU schedule's rule): halfway values of -20 + i lie 10-11.5
+    from the last, under every cheetah_vel GENTLE std (42-72): the half schedule is within; of
+    -200 + i, 100-101.5, over every std: only the last evaluation is."""
+    import importlib.util
+    spec = importlib.util.spec_from_file_location(
+        "schedule_check", plots.Path(__file__).resolve().parents[1] / "bench/schedule_check.py")
+    check = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(check)
+    near = write_run(tmp_path, resolved("cheetah_vel", seed=0), -20.0, tag="near")
+    far = write_run(tmp_path, resolved("cheetah_vel", seed=1), -200.0, tag="far")
+    total = bk.BUDGETS["cpu"] * bk.STEPS_PER_ITER
+    rows, shortest = check.check(near)
+    assert shortest == total // 2 and abs(rows[0][1]["given_context_train"] - 10 / 42.32) < 1e-9
+    assert check.check(far)[1] == total
+    assert check.main([str(near)]) == 0 and f"shortest within one paper std: {total // 2}" in \
+        capsys.readouterr().out

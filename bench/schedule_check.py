@@ -1,0 +1,61 @@
+"""The CPU schedule's rule (docs/mujoco.md, "The schedule"): how far each evaluation of a run
+lies from the run's last evaluation, in the paper's stds (Table 1, the same method and family),
+and the shortest schedule whose four returns are all within one std of it. A run at a constant
+learning rate is a prefix of any longer one, so its metrics.csv gives every shorter schedule.
+
+    python bench/schedule_check.py results/cheetah_vel/gentle/paper/seed0 [more run dirs]
+"""
+import argparse
+import csv
+import json
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import plots  # noqa: E402  (owner of the paper's numbers)
+
+RETURNS = ("given_context_train", "given_context_test", "one_shot_train", "one_shot_test")
+
+
+def paper_stds(env: str, algo: str) -> dict:
+    """Return key -> the paper's Table 1 std of this method on this family."""
+    i = plots.PAPER_TABLE1_COLUMNS.index(algo)
+    return {f"{p}_{s}": rows[env][i][1] for (p, s), rows in plots.PAPER_TABLE1.items()
+            if env in rows}
+
+
+def check(run: Path) -> tuple[list, int]:
+    """-> rows (grad_steps, {return: distance in stds}) and the shortest steps within one."""
+    cfg = json.loads((run / "config.json").read_text())
+    stds = paper_stds(cfg["env"], cfg.get("algo") or "gentle")
+    with open(run / "metrics.csv") as f:
+        evals = [{k: float(v) for k, v in r.items() if v != ""} for r in csv.DictReader(f)]
+    last = evals[-1]
+    rows = [(int(e["grad_steps"]), {k: abs(e[k] - last[k]) / stds[k] for k in stds})
+            for e in evals]
+    shortest = next(steps for steps, d in rows if all(v <= 1.0 for v in d.values()))
+    return rows, shortest
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("runs", nargs="+", type=Path, help="run folders with config.json and "
+                                                       "metrics.csv")
+    args = p.parse_args(argv)
+    for run in args.runs:
+        if not (run / "metrics.csv").is_file() or not (run / "config.json").is_file():
+            p.error(f"{run}: no config.json and metrics.csv there")
+        rows, shortest = check(run)
+        keys = [k for k in RETURNS if k in rows[0][1]]
+        print(f"{run}: last evaluation at {rows[-1][0]} steps; distance in paper stds "
+              f"({', '.join(keys)})")
+        for steps, d in rows:
+            within = "  within" if all(v <= 1.0 for v in d.values()) else ""
+            print(f"  {steps:>7} " + " ".join(f"{d[k]:6.2f}" for k in keys) + within)
+        print(f"  shortest within one paper std: {shortest}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
