@@ -17,17 +17,10 @@ import plots  # noqa: E402  (owner of the paper's numbers)
 RETURNS = ("given_context_train", "given_context_test", "one_shot_train", "one_shot_test")
 
 
-def paper_stds(env: str, algo: str) -> dict:
-    """Return key -> the paper's Table 1 std of this method on this family."""
-    i = plots.PAPER_TABLE1_COLUMNS.index(algo)
-    return {f"{p}_{s}": rows[env][i][1] for (p, s), rows in plots.PAPER_TABLE1.items()
-            if env in rows}
-
-
 def check(run: Path) -> tuple[list, int]:
     """-> rows (grad_steps, {return: distance in stds}) and the shortest steps within one."""
     cfg = json.loads((run / "config.json").read_text())
-    stds = paper_stds(cfg["env"], cfg.get("algo") or "gentle")
+    stds = plots.paper_stds(cfg["env"], plots.V(cfg.get("algo") or "gentle"))  # Table 1
     with open(run / "metrics.csv") as f:
         evals = [{k: float(v) for k, v in r.items() if v != ""} for r in csv.DictReader(f)]
     last = evals[-1]
