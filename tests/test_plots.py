@@ -4,6 +4,7 @@ figures as files, the command grid, --collect and CLI errors."""
 import csv
 import json
 import shlex
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -498,7 +499,7 @@ def test_schedule_check_finds_the_shortest_evaluation_within_one_paper_std(tmp_p
     -200 + i, 100-101.5, over every std: only the last evaluation is."""
     import importlib.util
     spec = importlib.util.spec_from_file_location(
-        "schedule_check", plots.Path(__file__).resolve().parents[1] / "bench/schedule_check.py")
+        "schedule_check", Path(__file__).resolve().parents[1] / "bench" / "schedule_check.py")
     check = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(check)
     near = write_run(tmp_path, resolved("cheetah_vel", seed=0), -20.0, tag="near")
