@@ -797,7 +797,11 @@ def train_dynamics(data: TaskData, s: DynamicsSettings, hidden: int, fam,
     stale = torch.zeros(T, dtype=torch.long, device=dev)
     active = torch.ones(T, dtype=torch.bool, device=dev)
     task_epochs = torch.zeros(T, dtype=torch.long, device=dev)  # the epoch each task stopped at
-    for epoch in range(s.dyn_max_epochs):
+    # early stopping ends it before the cap: the bar shows the cap, the tasks still training
+    # and their mean holdout MSE
+    bar = tqdm(range(s.dyn_max_epochs), desc=f"dynamics {fam.name}", unit="epoch",
+               leave=False, mininterval=5)
+    for epoch in bar:
         order = torch.argsort(torch.rand(T * E, n_tr, generator=gen), dim=1).to(dev)
         # only the members of tasks still training are computed: a stopped task's snapshot is
         # frozen, and members share no weights, so the others train exactly as with it
@@ -821,8 +825,10 @@ def train_dynamics(data: TaskData, s: DynamicsSettings, hidden: int, fam,
         stopping = active & (stale >= s.dyn_patience)
         task_epochs[stopping] = epoch + 1
         active &= ~stopping
+        bar.set_postfix(tasks=int(active.sum()), mse=f"{best.mean().item():.4g}", refresh=False)
         if not active.any():
             break
+    bar.close()
     model.load_state_dict(best_state)
     model.holdout_mse = best.view(T, E).mean(1).tolist()
     model.epochs = epoch + 1
