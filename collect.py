@@ -430,9 +430,11 @@ class Rollout(NamedTuple):
 
 
 def rollout(family: str, task_ids, policy, n_episodes: int, seed: int,
-            record: bool = False) -> Rollout:
+            record: bool = False, desc: str | None = None) -> Rollout:
     """Run `policy(obs [n, obs_dim]) -> actions [n, act_dim]` on one env per task until every
-    task has `n_episodes` finished episodes."""
+    task has `n_episodes` finished episodes; `desc`: a progress bar over the episodes."""
+    bar = tqdm(total=n_episodes, desc=desc, unit="episode", leave=False, mininterval=5) \
+        if desc else None
     venv = envs.TaskVecEnv(family, task_ids, seed=seed)
     obs, _ = venv.reset()
     n = venv.num_envs
@@ -457,6 +459,10 @@ def rollout(family: str, task_ids, policy, n_episodes: int, seed: int,
         ep_succ[term | trunc] = 0.0
         done_eps += ((term | trunc) & active)
         obs = next_obs
+        if bar is not None and done_eps.min() > bar.n:  # episodes every task has finished
+            bar.update(int(done_eps.min()) - bar.n)
+    if bar is not None:
+        bar.close()
     success = success if venv.fam.has_success else None
     if not record:
         return Rollout(returns, None, success)
@@ -1025,7 +1031,8 @@ def make_datasets(cfg: CollectConfig, run: Path) -> list[Path]:
                 torch.manual_seed(cfg.seed + 1 + 1000 * i)
                 ret, trans, _ = rollout(cfg.env, list(range(fam.n_tasks)),
                                         lambda o: actor_act(actor, o, True, cfg.device, codes),
-                                        share[i], cfg.seed + 1 + 1000 * i, record=True)
+                                        share[i], cfg.seed + 1 + 1000 * i, record=True,
+                                        desc=f"{cfg.env} {kind}")
             if i:  # episode ids continue across the parts of a mixed dataset
                 for k, t in enumerate(trans):
                     t["episode"] = t["episode"] + sum(share[:i])
@@ -1139,7 +1146,7 @@ def scripted_datasets(cfg: CollectConfig) -> list[Path]:
             print(f"[collect] {cfg.env} {kind}: part {i + 1}/{n_parts}, {share[i]} episodes "
                   f"per task of {fam.max_steps} steps")
             ret, trans, succ = rollout(cfg.env, tasks, pol, share[i], cfg.seed + 1 + 1000 * i,
-                                       record=True)
+                                       record=True, desc=f"{cfg.env} {kind}")
             if i:  # episode ids continue across the parts of a mixed dataset
                 for t in trans:
                     t["episode"] = t["episode"] + sum(share[:i])

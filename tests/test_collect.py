@@ -472,6 +472,21 @@ def test_committed_experts_match_the_preset_and_rebuild_their_returns(family):
     assert (np.abs(diff) <= 8 * se).all(), (diff, se)               # no task far off
 
 
+
+def test_rollout_progress_bar_leaves_the_data_unchanged(capsys):
+    """The bar is over the episodes per task, and showing it changes nothing."""
+    tasks = list(range(envs.get_family("point_robot").n_tasks))
+    plain = collect.rollout("point_robot", tasks, collect.random_policy(2, 0), 3, 0, record=True)
+    capsys.readouterr()
+    shown = collect.rollout("point_robot", tasks, collect.random_policy(2, 0), 3, 0, record=True,
+                            desc="point_robot test")
+    err = capsys.readouterr().err
+    assert "point_robot test" in err and "0/3 " in err
+    np.testing.assert_array_equal(plain.returns, shown.returns)
+    for a, b in zip(plain.transitions, shown.transitions):
+        for k in collect.FIELDS:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
 # ---------------------------------------------------------------------------------- Minari
 def random_point_robot_data(d, n_episodes=3):
     """A small random-policy point_robot dataset in the npz format."""
