@@ -472,7 +472,6 @@ def test_committed_experts_match_the_preset_and_rebuild_their_returns(family):
     assert (np.abs(diff) <= 8 * se).all(), (diff, se)               # no task far off
 
 
-
 def test_rollout_progress_bar_leaves_the_data_unchanged(capsys):
     """The bar is over the episodes per task, and showing it changes nothing."""
     tasks = list(range(envs.get_family("point_robot").n_tasks))
@@ -486,6 +485,7 @@ def test_rollout_progress_bar_leaves_the_data_unchanged(capsys):
     for a, b in zip(plain.transitions, shown.transitions):
         for k in collect.FIELDS:
             np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
 
 # ---------------------------------------------------------------------------------- Minari
 def random_point_robot_data(d, n_episodes=3):
