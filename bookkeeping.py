@@ -22,6 +22,8 @@ import json
 import os
 import random
 import re
+import shlex
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -195,6 +197,22 @@ STEPS_PER_ITER = 400  # S in Alg. 2 (official), the default of every budget
 # ---------------------------------------------------------------------------------------------
 # Run folders: config.json, metrics.csv, ckpt.pt, final.json
 # ---------------------------------------------------------------------------------------------
+def provenance() -> dict:
+    """The command and the git commit that wrote a run's final.json ("dirty": uncommitted
+    changes to tracked files; commit None outside a git checkout)."""
+    root = Path(__file__).resolve().parent
+
+    def git(*a):
+        try:
+            return subprocess.run(["git", *a], cwd=root, capture_output=True, text=True,
+                                  timeout=10).stdout.strip()
+        except (OSError, subprocess.SubprocessError):
+            return ""
+    commit = git("rev-parse", "HEAD") or None
+    return {"command": "python " + shlex.join([Path(sys.argv[0]).name, *sys.argv[1:]]),
+            "commit": commit, "dirty": bool(commit and git("status", "--porcelain", "-uno"))}
+
+
 def run_dir(out_dir, env: str, algo: str, tag: str, seed: int) -> Path:
     return Path(out_dir) / env / algo / tag / f"seed{seed}"
 

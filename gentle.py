@@ -1263,7 +1263,8 @@ def train(cfg: Shared, make=None, resolve_fn=None) -> dict:
              "algo": agent.algo, "seed": r.seed, "tag": r.tag,
              # which datasets the run saw: seeds trained on re-collected data can be told apart
              "data": {"train": bk.fingerprint(data["train"].packed),
-                      "context": bk.fingerprint(data["ctx"].packed)}}
+                      "context": bk.fingerprint(data["ctx"].packed)},
+             "provenance": bk.provenance()}  # the code and command that ended the run
     if not (out / "z_test.npz").exists():
         save_representations(agent, cfg, data, out / "z_test.npz")
     bk.save_json(out / "final.json", final)

@@ -325,6 +325,7 @@ def test_end_to_end_outputs_and_resume(tiny_data, tmp_path, monkeypatch):
     # final.json names the datasets: the context fingerprint is the dynamics cache's
     assert list((tiny_data / "point_robot").glob(f"dynamics_expert_{final['data']['context']}_*"))
     assert final["data"]["train"] == final["data"]["context"]  # both the expert data here
+    assert final["provenance"]["command"].startswith("python ") and "commit" in final["provenance"]
     # a checkpoint of another configuration is refused, naming what differs
     with pytest.raises(ValueError, match=r"\(lr differ\)"):
         gentle.train(gentle.make_config(**{**kw, "lr": 1e-3}))
@@ -713,3 +714,12 @@ def test_bf16_warns_only_on_a_cpu_without_native_bfloat16(tiny_data, monkeypatch
     monkeypatch.setattr(gentle, "cpu_has_bf16", lambda: native)
     setup(tiny_data, bf16=True)
     assert ("warning: --bf16" in capsys.readouterr().err) is not native
+
+
+def test_provenance_names_the_command_and_the_checked_out_commit():
+    import subprocess
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(bk.__file__).parent,
+                          capture_output=True, text=True).stdout.strip()
+    p = bk.provenance()
+    assert p["command"].startswith("python ") and p["commit"] == (head or None)
+    assert isinstance(p["dirty"], bool)
