@@ -190,8 +190,15 @@ def cli(cls, argv=None, description: str = "", checks=None, presets=None):
 # whose four returns lie within one paper std of the last evaluation of a run as long as 2.5 h
 # allow on a 2-core CPU (two threads, one job at a time). The schedule is part of a run's
 # settings: plots.py counts each family at its documented budget, never pooling budgets.
+# ant_dir's curves (docs/mujoco.md) put FOCAL's plateau at ~48k, so its cpu budget is longer.
 BUDGETS = {"paper": 500, "cpu": 100}
+CPU_BUDGET_BY_FAMILY = {"ant_dir": 130}  # 52k gradient steps
 STEPS_PER_ITER = 400  # S in Alg. 2 (official), the default of every budget
+
+
+def budget_iterations(budget: str, env: str) -> int:
+    """Iterations that --budget sets for family `env` (cpu: the family's own where it has one)."""
+    return CPU_BUDGET_BY_FAMILY.get(env, BUDGETS["cpu"]) if budget == "cpu" else BUDGETS[budget]
 
 
 # ---------------------------------------------------------------------------------------------

@@ -112,7 +112,9 @@ class Data:
 
 BUDGET_HELP = ("sets --iterations: " + ", ".join(
     f"{name} {n} ({n * bk.STEPS_PER_ITER // 1000}k gradient steps)"
-    for name, n in bk.BUDGETS.items()) +
+    for name, n in bk.BUDGETS.items()) + ", ".join(
+    f" ({env}: {n} iterations, {n * bk.STEPS_PER_ITER // 1000}k)"
+    for env, n in bk.CPU_BUDGET_BY_FAMILY.items()) +
     "; paper = official, cpu = the MuJoCo CPU schedule (docs/mujoco.md)")
 
 
@@ -270,9 +272,10 @@ def resolve_shared(cfg: Shared, quick: dict) -> Shared:
     if cfg.run.quick and budget != "paper":
         raise ValueError(f"--quick has its own budget ({quick['iterations']} iterations); "
                          f"drop --budget {budget} or --quick")
-    if budget != "paper" and cfg.schedule.iterations not in (0, bk.BUDGETS[budget]):
-        raise ValueError(f"--budget {budget} sets iterations={bk.BUDGETS[budget]}; drop "
-                         f"--budget to choose --iterations yourself")
+    n_budget = bk.budget_iterations(budget, cfg.run.env)
+    if budget != "paper" and cfg.schedule.iterations not in (0, n_budget):
+        raise ValueError(f"--budget {budget} sets iterations={n_budget} for {cfg.run.env}; "
+                         f"drop --budget to choose --iterations yourself")
     if cfg.run.quick:
         default = bk.flat(type(cfg)())
         now = bk.flat(cfg)
@@ -284,7 +287,7 @@ def resolve_shared(cfg: Shared, quick: dict) -> Shared:
             cfg = bk.replace(cfg, data_dir="data/quick")
     d = fam.defaults
     n_train = len(fam.train_ids)
-    cfg = bk.replace(cfg, iterations=cfg.schedule.iterations or bk.BUDGETS[budget],
+    cfg = bk.replace(cfg, iterations=cfg.schedule.iterations or n_budget,
                      meta_batch=cfg.schedule.meta_batch or d.meta_batch,
                      hidden=cfg.nets.hidden or d.net_size, latent=cfg.nets.latent or d.latent_dim,
                      discount=cfg.td3.discount or d.discount,

@@ -433,16 +433,19 @@ def budget_of(env: str, budget: str = "documented") -> str:
 
 
 def budget_steps(env: str, budget: str = "documented") -> int:
-    return bk.BUDGETS[budget_of(env, budget)] * bk.STEPS_PER_ITER
+    return bk.budget_iterations(budget_of(env, budget), env) * bk.STEPS_PER_ITER
 
 
 def budget_text(budget: str = "documented") -> str:
     """What the tables' captions say is counted."""
+    own = "".join(f", {PAPER_NAMES[e]} {budget_steps(e, 'cpu')}"
+                  for e in bk.CPU_BUDGET_BY_FAMILY)
     if budget != "documented":
-        return f"{budget_steps('point_robot', budget)} gradient steps (`--budget {budget}`)"
+        return (f"{budget_steps('point_robot', budget)} gradient steps (`--budget {budget}`"
+                f"{own if budget == 'cpu' else ''})")
     return (f"the documented budget: Point-Robot {budget_steps('point_robot')} gradient steps "
             f"(the paper's, `--budget paper`), the MuJoCo and ML1 families "
-            f"{budget_steps('ant_dir')} (`--budget cpu`, docs/mujoco.md)")
+            f"{budget_steps('cheetah_vel')}{own} (`--budget cpu`, docs/mujoco.md)")
 
 
 # ---------------------------------------------------------------------------------------------

@@ -345,7 +345,7 @@ def test_cli_errors(args, msg, tmp_path, capsys):
 
 def test_budget_is_shared_with_gentle():
     cfg = baselines.resolve(baselines.make_config(algo="focal", env="ant_dir", budget="cpu"))
-    assert cfg.schedule.iterations == bk.BUDGETS["cpu"]
+    assert cfg.schedule.iterations == bk.budget_iterations("cpu", "ant_dir") == 130
 
 
 def test_cli_smoke_subprocess():

@@ -395,6 +395,8 @@ def test_budget_sets_the_iterations():
     assert sched().schedule.iterations == 500 and sched(iterations=7).schedule.iterations == 7
     cpu = sched(budget="cpu")
     assert (cpu.schedule.iterations, cpu.schedule.steps_per_iter) == (bk.BUDGETS["cpu"], 400)
+    ant = gentle.resolve(gentle.make_config(env="ant_dir", budget="cpu"))  # its own cpu budget
+    assert ant.schedule.iterations == bk.CPU_BUDGET_BY_FAMILY["ant_dir"] != bk.BUDGETS["cpu"]
     assert gentle.resolve(cpu) == cpu
 
 
@@ -422,7 +424,7 @@ def test_budget_sets_the_iterations():
     (["--data-source", "hdf5"], "--data-source 'hdf5': choose npz or minari"),
     (["--budget", "gpu"], "--budget 'gpu': choose one of paper, cpu"),
     (["--budget", "cpu", "--iterations", "7"], f"--budget cpu sets iterations="
-                                               f"{bk.BUDGETS['cpu']}; drop --budget"),
+                                               f"{bk.BUDGETS['cpu']} for point_robot; drop --budget"),
     (["--quick", "--budget", "cpu"], "--quick has its own budget (30 iterations)"),
 ])
 def test_cli_errors(args, msg, tmp_path, capsys):

@@ -177,11 +177,13 @@ def test_each_family_counts_at_its_documented_budget(made, tmp_path):
     200k steps is listed, not pooled; `--budget paper` counts it and drops the CPU runs."""
     root, _, t = made
     cpu = plots.budget_steps("ant_dir")
-    assert plots.budget_steps("point_robot") == 200_000 and cpu == bk.BUDGETS["cpu"] * 400
+    assert plots.budget_steps("point_robot") == 200_000
+    assert cpu == bk.budget_iterations("cpu", "ant_dir") * 400 != plots.budget_steps("cheetah_vel")
     assert row(t["runs"], "`ant_dir/gentle/paper200k/seed1`")[-1] == \
         f"budget 200000 gradient steps (500 x 400), not {cpu}"
     assert row(t["table1"], "Ant-Dir", "Train")[8] == "300.00 (n=1)"  # the CPU-schedule seed 0
-    assert f"Ant-Dir {cpu}" not in t["table1"] and f"families {cpu} (`--budget cpu`" in t["table1"]
+    assert f"families {plots.budget_steps('cheetah_vel')}, Ant-Dir {cpu} (`--budget cpu`" in \
+        t["table1"]
     out = plots.make_all(plots.PlotConfig(root=str(root), out=str(tmp_path), budget="paper",
                                           tsne_per_task=6, tsne_perplexity=5))
     paper = {p.stem: p.read_text() for p in out["tables"]}
@@ -367,7 +369,8 @@ def test_commands_options(capsys):
     assert sorted((c["algo"] if "algo" in c else "gentle", c["seed"]) for c in cfgs) == sorted(
         (a, s) for a in plots.METHODS for s in (0, 1, 2, 7))
     assert all(c["env"] == "ant_dir" and c["threads"] == 1 for c in cfgs)
-    assert all(c["budget"] == "cpu" and c["iterations"] == bk.BUDGETS["cpu"] for c in cfgs)
+    assert all(c["budget"] == "cpu" and c["iterations"] == bk.budget_iterations("cpu", "ant_dir")
+               for c in cfgs)
     assert all(c["encoder_pretrain"] == (2000 if c.get("algo") == "borel" else 0)
                for c in cfgs if "algo" in c)
     # runs on the ratio figure's family evaluate every 10 iterations (its curves' steps)
