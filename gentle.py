@@ -112,9 +112,9 @@ class Data:
 
 BUDGET_HELP = ("sets --iterations: " + ", ".join(
     f"{name} {n} ({n * bk.STEPS_PER_ITER // 1000}k gradient steps)"
-    for name, n in bk.BUDGETS.items()) + ", ".join(
-    f" ({env}: {n} iterations, {n * bk.STEPS_PER_ITER // 1000}k)"
-    for env, n in bk.CPU_BUDGET_BY_FAMILY.items()) +
+    for name, n in bk.BUDGETS.items()) + " (" + ", ".join(
+    f"{env}: {n} iterations, {n * bk.STEPS_PER_ITER // 1000}k"
+    for env, n in bk.CPU_BUDGET_BY_FAMILY.items()) + ")" +
     "; paper = official, cpu = the MuJoCo CPU schedule (docs/mujoco.md)")
 
 
