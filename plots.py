@@ -891,8 +891,20 @@ def tsne_2d(z: np.ndarray, perplexity: float, seed: int = 0) -> np.ndarray:
                 random_state=seed).fit_transform(z.astype(np.float64))
 
 
+def nearest_centroid_accuracy(z: np.ndarray) -> float:
+    """z [tasks, n, latent] -> the share of the z vectors nearer (Euclidean, in z space, not
+    in the 2-D projection) to their own task's mean z than to any other task's: 1 when the
+    tasks form apart clusters, ~1/tasks when they are intertwined. Scale-free, as the t-SNE
+    is: z that differ by 1e-5 (CORRO's collapsed encoder on cheetah_vel) still separate."""
+    centroids = z.mean(1)                                                   # [T, latent]
+    dist = ((z[:, :, None, :] - centroids[None, None]) ** 2).sum(-1)       # [T, n, T]
+    return float((dist.argmin(-1) == np.arange(len(z))[:, None]).mean())
+
+
 def fig_tsne(cells, env: str, cfg: PlotConfig, root: Path, path: Path, written: list):
-    """Sec. 5.3: z of each test task from online context, one panel per method."""
+    """Sec. 5.3: z of each test task from online context, one panel per method, titled with
+    the z's nearest-centroid accuracy (how far the clusters the paper reads off the picture
+    are apart in z itself)."""
     plt = pyplot()
     fig, axes = plt.subplots(1, len(METHODS), figsize=(4 * len(METHODS), 4), squeeze=False,
                              layout="constrained")
@@ -908,13 +920,16 @@ def fig_tsne(cells, env: str, cfg: PlotConfig, root: Path, path: Path, written: 
         with np.load(root / run.path / "z_test.npz") as f:
             z, task = f["z"], f["task"]
         n = min(cfg.tsne_per_task, z.shape[1])                    # z [T, 400, latent]
+        acc = nearest_centroid_accuracy(z[:, :n])
         task = task.reshape(z.shape[0], -1)[:, :n].reshape(-1)    # [T * n]
         z = z[:, :n].reshape(-1, z.shape[-1])                     # [T * n, latent]
         xy = tsne_2d(z, cfg.tsne_perplexity, seed=0)
         for i, t in enumerate(np.unique(task)):
             pts = xy[task == t]
             ax.scatter(pts[:, 0], pts[:, 1], s=3, color=plt.cm.tab20(i % 20), label=str(t))
-        ax.set_title(f"{METHOD_NAMES[a]} (seed {run.seed})")
+        ax.set_title(f"{METHOD_NAMES[a]} (seed {run.seed}), nearest-centroid {acc:.2f}")
+        print(f"[plots] tsne_{env}: {METHOD_NAMES[a]} seed {run.seed}, nearest-centroid "
+              f"accuracy of z {acc:.3f} ({len(np.unique(task))} test tasks x {n})")
     drawn = [ax for ax in axes[0] if ax.collections]
     if drawn:
         drawn[-1].legend(title="task", fontsize=6, markerscale=3, loc="center left",

@@ -262,6 +262,17 @@ def test_tsne_uses_sklearn_and_separates_clusters():
     assert min(np.linalg.norm(c[i] - c[j]) for i in range(3) for j in range(i)) > 2 * spread
 
 
+def test_nearest_centroid_accuracy_tells_apart_clusters_from_a_collapse():
+    rng = np.random.default_rng(0)
+    apart = np.eye(3, 5)[:, None] * 10 + rng.normal(size=(3, 12, 5)) * 0.1   # [T, n, latent]
+    assert plots.nearest_centroid_accuracy(apart) == 1.0
+    mixed = rng.normal(size=(3, 400, 5))              # one cloud for every task: chance, 1/3
+    assert abs(plots.nearest_centroid_accuracy(mixed) - 1 / 3) < 0.1
+    half = apart.copy()
+    half[1, :6] = apart[2, :6]                        # half of task 1's z lie in task 2's cluster
+    assert abs(plots.nearest_centroid_accuracy(half) - (36 - 6) / 36) < 1e-9
+
+
 def test_cell_keys_match_the_configs_gentle_and_baselines_write():
     for env in plots.FAMILIES:  # plots' family defaults == gentle.resolve's
         assert plots.run_cell_key(resolved(env)) == plots.V("gentle").key(env)
@@ -511,5 +522,10 @@ def test_schedule_check_finds_the_shortest_evaluation_within_one_paper_std(tmp_p
     rows, shortest = check.check(near)
     assert shortest == total // 2 and abs(rows[0][1]["given_context_train"] - 10 / 42.32) < 1e-9
     assert check.check(far)[1] == total
+    cut, shortest = check.check(far, until=total // 2)  # the half run it continued
+    assert [r[0] for r in cut] == [total // 2] and shortest == total // 2
     assert check.main([str(near)]) == 0 and f"shortest within one paper std: {total // 2}" in \
         capsys.readouterr().out
+    with pytest.raises(SystemExit) as e:
+        check.main(["--until", "1", str(near)])
+    assert e.value.code == 2 and "no evaluation at or before 1" in capsys.readouterr().err
