@@ -262,7 +262,7 @@ def test_tsne_uses_sklearn_and_separates_clusters():
     assert min(np.linalg.norm(c[i] - c[j]) for i in range(3) for j in range(i)) > 2 * spread
 
 
-def test_nearest_centroid_accuracy_tells_apart_clusters_from_a_collapse():
+def test_nearest_centroid_accuracy_tells_apart_clusters_from_intertwined_tasks():
     rng = np.random.default_rng(0)
     apart = np.eye(3, 5)[:, None] * 10 + rng.normal(size=(3, 12, 5)) * 0.1   # [T, n, latent]
     assert plots.nearest_centroid_accuracy(apart) == 1.0
