@@ -9,18 +9,27 @@ figures behind docs/baselines.md's CORRO discussion). For each run directory (wi
   task probe R^2 on the test tasks of a linear map z -> the task's parameters fitted on the
              training tasks (z from 256 expert transitions; the parameters as
              envs.task_codes gives them: point_robot's goal, cheetah_vel's speed, ant_dir's
-             (cos, sin) of the angle, hopper / walker's log-multipliers);
+             (cos, sin) of the angle, hopper / walker's log-multipliers); with the run's
+             z_test.npz, the same map's R^2 on the test tasks' z from online context (collected
+             by the meta-policy, Sec. 5.3) and how far those lie from the expert-context z;
   negatives  (CORRO with the CVAE) how far the CVAE's negative rewards fall from the anchor's
              reward, and, on point_robot, how far the true rewards of the other training tasks
-             at the same (s, a) do (r = -||s' - goal||).
+             at the same (s, a) do (r = -||s' - goal||);
+  returns    (with the run's final.json) R^2 over all tasks of a linear fit of the per-task
+             final returns on the task parameters: a policy that ignores the task behaves
+             alike everywhere, so on ant_dir it walks one way and returns A cos(theta - phi) + c
+             (R^2 near 1, A and phi printed); a task-following one returns alike on every task.
 
     python bench/probe_representations.py runs/point_robot/corro/TAG/seed0 [more run dirs]
     python bench/probe_representations.py runs/.../seed0/ckpt_it50.pt  (a checkpoint file)
+    python bench/probe_representations.py results/ant_dir/*/paper/seed0  (returns only)
 """
 import argparse
+import json
 import sys
 from pathlib import Path
 
+import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -42,6 +51,29 @@ def load_run(run: Path):
     agent = make(cfg, fam, torch.device("cpu"))
     agent.load_state_dict(ck["agent"])
     return cfg, fam, agent
+
+
+def return_fit(returns, codes):
+    """Least squares returns [n] ~ codes [n, d] @ w + c -> (w [d], c, R^2)."""
+    A = torch.cat([torch.as_tensor(codes, dtype=torch.float64),
+                   torch.ones(len(codes), 1, dtype=torch.float64)], 1)
+    r = torch.as_tensor(returns, dtype=torch.float64)
+    sol = torch.linalg.lstsq(A, r[:, None]).solution[:, 0]
+    r2 = 1 - ((A @ sol - r) ** 2).sum() / ((r - r.mean()) ** 2).sum()
+    return sol[:-1], float(sol[-1]), float(r2)
+
+
+def print_return_fit(per_task: dict, env: str, train_ids: list, test_ids: list):
+    codes = envs.task_codes(env)
+    new_test = test_ids != train_ids  # cheetah_dir tests on its training tasks
+    for proto in ("given_context", "one_shot"):
+        ret = per_task[f"{proto}_train"] + (per_task[f"{proto}_test"] if new_test else [])
+        w, c, r2 = return_fit(ret, codes[train_ids + (test_ids if new_test else [])])
+        line = f"  returns, {proto:>13}: linear fit on the task parameters R^2 {r2:.3f}, c {c:.1f}"
+        if env == "ant_dir":  # w = A (cos phi, sin phi)
+            phi = torch.rad2deg(torch.atan2(w[1], w[0])) % 360
+            line += f", A {w.norm():.1f}, phi {phi:.0f} deg"
+        print(line)
 
 
 @torch.no_grad()
@@ -80,6 +112,15 @@ def probe(run: Path, n: int = 2000):
         r2 = 1 - ((ones(z_test) @ w - g) ** 2).sum() / ((g - g.mean(0)) ** 2).sum()
         print(f"  task probe: linear z -> task parameters fitted on the {T} training tasks, "
               f"R^2 on the {len(dt.task_ids)} test tasks {r2:.3f}")
+        if not run.is_file() and (run / "z_test.npz").exists():
+            # Sec. 5.3's z, from context the meta-policy collected itself (z = 0): does it land
+            # where the same task's expert context puts it?
+            zo = torch.as_tensor(np.load(run / "z_test.npz")["z"]).mean(1)        # [T_test, m]
+            r2o = 1 - ((ones(zo) @ w - g) ** 2).sum() / ((g - g.mean(0)) ** 2).sum()
+            off = ~torch.eye(len(zo), dtype=torch.bool)
+            shift = (zo - z_test).norm(dim=-1).mean() / torch.cdist(z_test, z_test)[off].mean()
+            print(f"  online z (z_test.npz): task probe R^2 {r2o:.3f}; mean distance from the "
+                  f"same task's expert-context z {shift:.2f} x that between test tasks")
     b = d.sample(rows, n)
     expand = lambda zz: zz[:, None].expand(-1, n, -1)  # noqa: E731
     for name, zz in (("own z", z), ("other task's z", z.roll(1, 0)),
@@ -105,15 +146,30 @@ def probe(run: Path, n: int = 2000):
             other = (r_all - p["rew"][..., None]).abs().sum(-1) / (T - 1)
             print(f"  negatives: true rewards of the other training tasks at the same (s, a): "
                   f"mean |r_j - r| {other.mean():.3f}, std over tasks {r_all.std(-1).mean():.3f}")
+    if not run.is_file() and (run / "final.json").exists():  # the last checkpoint's returns
+        print_return_fit(json.loads((run / "final.json").read_text())["per_task"], cfg.run.env,
+                         list(d.task_ids), list(data["eval_test"].task_ids))
 
 
-if __name__ == "__main__":
+def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("runs", nargs="+", type=Path)
     torch.set_num_threads(1)
     torch.manual_seed(0)
-    for r in p.parse_args().runs:
-        if not (r.is_file() or (r / "ckpt.pt").exists()):
-            sys.exit(f"{r}: no ckpt.pt (a run directory under runs/<env>/<algo>/<tag>/seed<k>, "
-                     f"or a checkpoint file)")
-        probe(r)
+    for r in p.parse_args(argv).runs:
+        if r.is_file() or (r / "ckpt.pt").exists():
+            probe(r)
+        elif (r / "final.json").exists():  # a committed result: its returns only
+            cfg = json.loads((r / "config.json").read_text())
+            fam = envs.get_family(cfg["env"])
+            print(f"{r} ({cfg.get('algo', 'gentle')}, {cfg['env']}, final.json only)")
+            print_return_fit(json.loads((r / "final.json").read_text())["per_task"], cfg["env"],
+                             fam.train_ids[:cfg.get("n_train_tasks") or fam.n_train],
+                             fam.test_ids)
+        else:
+            bk.fail(f"{r}: no ckpt.pt or final.json (a run directory under "
+                    f"runs/<env>/<algo>/<tag>/seed<k> or results/..., or a checkpoint file)")
+
+
+if __name__ == "__main__":
+    main()

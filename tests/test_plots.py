@@ -529,3 +529,34 @@ def test_schedule_check_finds_the_shortest_evaluation_within_one_paper_std(tmp_p
     with pytest.raises(SystemExit) as e:
         check.main(["--until", "1", str(near)])
     assert e.value.code == 2 and "no evaluation at or before 1" in capsys.readouterr().err
+
+
+def test_probe_return_fit_finds_a_task_blind_ant_walking_one_way(tmp_path, capsys):
+    """bench/probe_representations.py on a committed result (final.json only): per-task returns
+    300 cos(theta - 90 deg) + 20, what a policy that walks north on every task earns, fit with
+    R^2 1, A 300 and phi 90; returns alike on every task fit with R^2 near 0."""
+    import importlib.util
+    import envs
+    spec = importlib.util.spec_from_file_location(
+        "probe", Path(__file__).resolve().parents[1] / "bench" / "probe_representations.py")
+    probe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(probe)
+    theta = np.array([t["direction"] for t in envs.get_family("ant_dir").tasks])
+    blind = (300 * np.cos(theta - np.pi / 2) + 20).tolist()
+    w, c, r2 = probe.return_fit(blind, envs.task_codes("ant_dir"))
+    assert r2 == pytest.approx(1.0) and c == pytest.approx(20.0)
+    assert w.tolist() == pytest.approx([0.0, 300.0], abs=1e-3)  # float32 codes
+    d = write_run(tmp_path, resolved("ant_dir"), 400.0)
+    final = json.loads((d / "final.json").read_text())
+    final["per_task"] = {"given_context_train": blind[:10], "given_context_test": blind[10:],
+                         "one_shot_train": [400.0] * 9 + [401.0], "one_shot_test": [400.0] * 10}
+    (d / "final.json").write_text(json.dumps(final))
+    probe.main([str(d)])
+    out = capsys.readouterr().out
+    assert "given_context: linear fit on the task parameters R^2 1.000, c 20.0, A 300.0, " \
+           "phi 90 deg" in out
+    r2_flat = float(out.split("one_shot: linear fit on the task parameters R^2 ")[1].split(",")[0])
+    assert r2_flat < 0.5
+    with pytest.raises(SystemExit) as e:
+        probe.main([str(tmp_path / "nothing")])
+    assert e.value.code == 2 and "no ckpt.pt or final.json" in capsys.readouterr().err
