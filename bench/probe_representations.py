@@ -53,14 +53,19 @@ def load_run(run: Path):
     return cfg, fam, agent
 
 
+def with_bias(x):  # [n, d] -> [n, d + 1] float64 (float32 fits moved their last digits
+    # from one identical run to the next, and cannot resolve z that differ by 2e-5)
+    x = torch.as_tensor(x, dtype=torch.float64)
+    return torch.cat([x, torch.ones(len(x), 1, dtype=torch.float64)], 1)
+
+
 def r_squared(pred, target):  # [n, d] or [n]: 1 - residual / total sum of squares
     return 1 - ((pred - target) ** 2).sum() / ((target - target.mean(0)) ** 2).sum()
 
 
 def return_fit(returns, codes):
     """Least squares returns [n] ~ codes [n, d] @ w + c -> (w [d], c, R^2)."""
-    A = torch.cat([torch.as_tensor(codes, dtype=torch.float64),
-                   torch.ones(len(codes), 1, dtype=torch.float64)], 1)
+    A = with_bias(codes)
     r = torch.as_tensor(returns, dtype=torch.float64)
     sol = torch.linalg.lstsq(A, r[:, None]).solution[:, 0]
     return sol[:-1], float(sol[-1]), float(r_squared(A @ sol, r))
@@ -108,19 +113,17 @@ def probe(run: Path, n: int = 2000):
         rt = torch.arange(len(dt.task_ids))
         ctx_t = dt.gather(rt, dt.index(rt, cfg.schedule.context))
         z_test = agent.infer_z(gentle.context_of(ctx_t, use_next))
-        # float64: in float32 the fit's last digits moved from one identical run to the next
         codes = torch.as_tensor(envs.task_codes(cfg.run.env), dtype=torch.float64)  # [n, d]
-        ones = lambda x: torch.cat([x.double(), torch.ones(len(x), 1).double()], 1)  # noqa: E731
-        w = torch.linalg.lstsq(ones(z), codes[d.task_ids]).solution          # [m+1, d]
+        w = torch.linalg.lstsq(with_bias(z), codes[d.task_ids]).solution     # [m+1, d]
         g = codes[dt.task_ids]
-        r2 = r_squared(ones(z_test) @ w, g)
+        r2 = r_squared(with_bias(z_test) @ w, g)
         print(f"  task probe: linear z -> task parameters fitted on the {T} training tasks, "
               f"R^2 on the {len(dt.task_ids)} test tasks {r2:.3f}")
         if not run.is_file() and (run / "z_test.npz").exists():
             # Sec. 5.3's z, from context the meta-policy collected itself (z = 0): does it land
             # where the same task's expert context puts it?
             zo = torch.as_tensor(np.load(run / "z_test.npz")["z"]).double().mean(1)  # [T_test, m]
-            r2o = r_squared(ones(zo) @ w, g)
+            r2o = r_squared(with_bias(zo) @ w, g)
             off = ~torch.eye(len(zo), dtype=torch.bool)
             shift = (zo - z_test).norm(dim=-1).mean() / torch.cdist(z_test, z_test)[off].mean()
             print(f"  online z (z_test.npz): task probe R^2 {r2o:.3f}; mean distance from the "
