@@ -809,11 +809,25 @@ def runs_table(runs: list[Run], counted: str) -> str:
             (int(r.metrics[-1]["grad_steps"]) if r.metrics else 0)
         rows.append([f"`{r.path}`", r.config.get("env", "?") if r.config else "?",
                      (r.config.get("algo") or "gentle") if r.config else "?",
-                     r.config.get("seed", "?") if r.config else "?", steps_done, status])
+                     r.config.get("seed", "?") if r.config else "?", steps_done,
+                     data_text(r.final), status])
     return "\n".join([f"# Every run found ({len(runs)})", "",
                       f"Counted: finished, {counted}, the settings of the other runs "
-                      f"of its family and algorithm, one per configuration and seed.", "",
-                      md_table(["run", "env", "algo", "seed", "steps", "status"], rows), ""])
+                      f"of its family and algorithm, one per configuration and seed. "
+                      f"data: the hash of the datasets the run trained on (policy data, and "
+                      f"the encoder's context data where it differs; re-collected datasets "
+                      f"differ across CPU models), - where final.json predates it.", "",
+                      md_table(["run", "env", "algo", "seed", "steps", "data", "status"], rows),
+                      ""])
+
+
+def data_text(final: dict | None) -> str:
+    """final.json's dataset hashes: `train`, or `train / ctx context` when they differ."""
+    data = (final or {}).get("data") or {}
+    if "train" not in data:
+        return "-"
+    ctx = data.get("context", data["train"])
+    return f"`{data['train']}`" + ("" if ctx == data["train"] else f" / ctx `{ctx}`")
 
 
 # ---------------------------------------------------------------------------------------------

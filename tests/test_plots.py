@@ -172,6 +172,24 @@ def test_short_unfinished_differing_and_duplicate_runs_are_not_counted(made):
         row(t["runs"], "`point_robot/gentle/paper/seed0`")[-1]
 
 
+def test_runs_table_names_the_datasets_each_run_trained_on(made, tmp_path):
+    """runs.md's data column: final.json's dataset hashes, the context's only where it differs
+    from the policy data's, "-" for a final.json without them (runs from before the field)."""
+    _, _, t = made
+    assert row(t["runs"], "run")[5] == "data"
+    assert row(t["runs"], "`point_robot/gentle/paper/seed0`")[5] == "-"
+    for s, data in enumerate(({"train": "aaa1", "context": "aaa1"},
+                              {"train": "bbb2", "context": "ccc3"})):
+        d = write_run(tmp_path, resolved("ant_dir", seed=s), 1.0, tag="paper")
+        final = json.loads((d / "final.json").read_text())
+        (d / "final.json").write_text(json.dumps({**final, "data": data}))
+    out = plots.make_all(plots.PlotConfig(root=str(tmp_path), tsne_per_task=6,
+                                          tsne_perplexity=5))
+    runs = next(p for p in out["tables"] if p.stem == "runs").read_text()
+    assert row(runs, "`ant_dir/gentle/paper/seed0`")[5] == "`aaa1`"
+    assert row(runs, "`ant_dir/gentle/paper/seed1`")[5] == "`bbb2` / ctx `ccc3`"
+
+
 def test_each_family_counts_at_its_documented_budget(made, tmp_path):
     """point_robot at the paper's 200k steps, ant_dir at the CPU schedule: an ant_dir run of
     200k steps is listed, not pooled; `--budget paper` counts it and drops the CPU runs."""
