@@ -19,6 +19,7 @@ figures behind docs/baselines.md's CORRO discussion). For each run directory (wi
              final returns on the task parameters: a policy that ignores the task behaves
              alike everywhere, so on ant_dir it walks one way and returns A cos(theta - phi) + c
              (R^2 near 1, A and phi printed); a task-following one returns alike on every task.
+             On ant_dir it also lists the tasks (id, direction) whose return is below 0.
 
     python bench/probe_representations.py runs/point_robot/corro/TAG/seed0 [more run dirs]
     python bench/probe_representations.py runs/.../seed0/ckpt_it50.pt  (a checkpoint file)
@@ -81,6 +82,10 @@ def print_return_fit(per_task: dict, env: str, train_ids: list, test_ids: list):
         if env == "ant_dir":  # w = A (cos phi, sin phi)
             phi = torch.rad2deg(torch.atan2(w[1], w[0])) % 360
             line += f", A {w.norm():.1f}, phi {phi:.0f} deg"
+            ids = train_ids + (test_ids if new_test else [])
+            deg = np.degrees(np.arctan2(codes[ids, 1], codes[ids, 0])) % 360
+            below = [f"{i} ({a:.0f} deg)" for i, a, x in zip(ids, deg, ret) if x < 0]
+            line += f"; below 0 (walking away): {', '.join(below) or 'none'}"
         print(line)
 
 

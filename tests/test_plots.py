@@ -572,7 +572,11 @@ def test_probe_return_fit_finds_a_task_blind_ant_walking_one_way(tmp_path, capsy
     probe.main([str(d)])
     out = capsys.readouterr().out
     assert "given_context: linear fit on the task parameters R^2 1.000, c 20.0, A 300.0, " \
-           "phi 90 deg" in out
+           "phi 90 deg; below 0 (walking away): " in out
+    south = [f"{i} ({np.degrees(a) % 360:.0f} deg)" for i, a in enumerate(theta)
+             if 300 * np.cos(a - np.pi / 2) + 20 < 0]  # the tasks a north-walker walks away from
+    assert south and f"phi 90 deg; below 0 (walking away): {', '.join(south)}\n" in out
+    assert "one_shot: linear fit" in out and out.rstrip().endswith("below 0 (walking away): none")
     r2_flat = float(out.split("one_shot: linear fit on the task parameters R^2 ")[1].split(",")[0])
     assert r2_flat < 0.5
     with pytest.raises(SystemExit) as e:
