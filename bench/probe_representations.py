@@ -15,6 +15,13 @@ figures behind docs/baselines.md's CORRO discussion). For each run directory (wi
   negatives  (CORRO with the CVAE) how far the CVAE's negative rewards fall from the anchor's
              reward, and, on point_robot, how far the true rewards of the other training tasks
              at the same (s, a) do (r = -||s' - goal||);
+  model err  (--model-error; GENTLE on ant_dir) the error of the pre-trained reward models M_i
+             on one D_aug of Algorithm 1 as the run builds it (its ratio, its policy's
+             actions), split into pairs whose state comes from the ego dataset and from the
+             other tasks' datasets; the true reward of task i at (s, a) by one simulated step
+             from s (the ant's dynamics do not depend on its x, y, which the observation
+             omits). Sec. 5.4 blames the large ratios' drop on this error. Loads seed 0's
+             cached ensembles, or trains them (minutes) when the cache is missing;
   returns    (with the run's final.json) R^2 over all tasks of a linear fit of the per-task
              final returns on the task parameters: a policy that ignores the task behaves
              alike everywhere, so on ant_dir it walks one way and returns A cos(theta - phi) + c
@@ -24,6 +31,7 @@ figures behind docs/baselines.md's CORRO discussion). For each run directory (wi
     python bench/probe_representations.py runs/point_robot/corro/TAG/seed0 [more run dirs]
     python bench/probe_representations.py runs/.../seed0/ckpt_it50.pt  (a checkpoint file)
     python bench/probe_representations.py results/ant_dir/*/paper/seed0  (returns only)
+    python bench/probe_representations.py --model-error runs/ant_dir/gentle/ratio1-15/seed0
 """
 import argparse
 import json
@@ -170,14 +178,61 @@ def probe(run: Path, n: int = 2000):
                          list(data["eval_test"].task_ids))
 
 
+def ant_dir_rewards(env, obs: np.ndarray, act: np.ndarray) -> np.ndarray:
+    """True rewards of env's task at raw ant_dir observations [P, 27] and actions [P, 8]: one
+    simulated step from each state, placed at x = y = 0 (obs = qpos[2:], qvel)."""
+    out = np.empty(len(obs))
+    for k, (o, a) in enumerate(zip(obs, act)):
+        env.set_state(np.concatenate([[0.0, 0.0], o[:13]]), o[13:])
+        out[k] = env.step(a)[1]
+    return out
+
+
+@torch.no_grad()
+def model_error(run: Path):
+    """|M_i(s, a) - r_i(s, a)| on one D_aug (Alg. 1), ego states against other tasks' states."""
+    cfg, fam, agent = load_run(run)
+    if agent.algo != "gentle" or cfg.run.env != "ant_dir":
+        bk.fail(f"{run}: --model-error needs a GENTLE run on ant_dir (this is {agent.algo} on "
+                f"{cfg.run.env})")
+    if cfg.relabeling.probing != "exact":
+        bk.fail(f"{run}: --model-error reads D_aug as --probing exact builds it (this run: "
+                f"--probing {cfg.relabeling.probing})")
+    data = gentle.load_data(cfg, fam, torch.device("cpu"))
+    with torch.random.fork_rng(devices=[]):  # as gentle.train: the cache key is the seed's
+        torch.manual_seed(cfg.run.seed)
+        dyn = gentle.get_dynamics(cfg, fam, data["ctx"])
+    aug = gentle.relabel(data["ctx"], dyn, agent.encoder, agent.backbone, cfg.relabeling)
+    mean, std = data["norm"]
+    obs = aug["obs"].numpy() * std + mean                                    # raw s [T, P, 27]
+    act, pred = aug["act"].numpy(), aug["rew"].numpy()                       # [T, P, 8], [T, P]
+    true = np.empty_like(pred)
+    env = fam.make(data["train_ids"][0]).unwrapped
+    env.reset(seed=0)
+    for i, task in enumerate(data["train_ids"]):
+        env.set_task(task)
+        true[i] = ant_dir_rewards(env, obs[i], act[i])
+    err = np.abs(pred - true)
+    ego = (aug["src"] == torch.arange(len(err))[:, None]).numpy()
+    print(f"  model error ({aug['n_ego']} ego + {aug['n_other']} other-task pairs per task, "
+          f"ratio {cfg.relabeling.ratio}): mean |M_i - r_i| ego {err[ego].mean():.3f}, other "
+          f"tasks {err[~ego].mean():.3f}; std of r_i over D_aug {true.std():.3f}")
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("runs", nargs="+", type=Path)
+    p.add_argument("--model-error", action="store_true",
+                   help="also the reward models' error on ego and other-task probing states "
+                        "(GENTLE on ant_dir; trains the ensembles when they are not cached)")
     torch.set_num_threads(1)
-    for r in p.parse_args(argv).runs:
+    args = p.parse_args(argv)
+    for r in args.runs:
         torch.manual_seed(0)  # a run's figures do not depend on the runs probed before it
         if r.is_file() or (r / "ckpt.pt").exists():
             probe(r)
+            if args.model_error:
+                model_error(r)
         elif (r / "final.json").exists():  # a committed result: its returns only
             cfg = json.loads((r / "config.json").read_text())
             fam = envs.get_family(cfg["env"])

@@ -610,3 +610,34 @@ def test_probe_return_fit_finds_a_task_blind_ant_walking_one_way(tmp_path, capsy
     with pytest.raises(SystemExit) as e:
         probe.main([str(tmp_path / "nothing")])
     assert e.value.code == 2 and "no ckpt.pt or final.json" in capsys.readouterr().err
+
+
+def test_probe_simulates_ant_dir_rewards_from_observations_alone():
+    """--model-error's truth: one step simulated from an observation (x, y set to 0) gives the
+    reward the env gave there, for any task, and a different reward for another direction."""
+    import importlib.util
+    import envs
+    spec = importlib.util.spec_from_file_location(
+        "probe", Path(__file__).resolve().parents[1] / "bench" / "probe_representations.py")
+    probe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(probe)
+    fam = envs.get_family("ant_dir")
+    env = fam.make(3)
+    obs, _ = env.reset(seed=1)
+    rng = np.random.default_rng(0)
+    rows = []
+    for _ in range(30):  # the ant wanders off the origin, so x, y matter if anything does
+        a = rng.uniform(-1, 1, 8).astype(np.float32)
+        nxt, r, term, _, _ = env.step(a)
+        rows.append((obs, a, r))
+        obs = nxt
+        if term:
+            break
+    o, a, r = (np.array(x) for x in zip(*rows))
+    sim = fam.make(0)
+    sim.reset(seed=0)
+    sim.set_task(3)
+    same = np.abs(probe.ant_dir_rewards(sim, o, a) - r)  # float32 obs; contacts amplify it
+    assert same.mean() < 0.01 and same.max() < 0.1
+    sim.set_task(13)  # 354 deg against task 3's 165 deg: the forward term changes sign
+    assert np.abs(probe.ant_dir_rewards(sim, o, a) - r).mean() > 10 * same.mean()
