@@ -20,7 +20,7 @@ figures behind docs/baselines.md's CORRO discussion). For each run directory (wi
              actions), split into pairs whose state comes from the ego dataset and from the
              other tasks' datasets; the true reward of task i at (s, a) by one simulated step
              from s (the ant's dynamics do not depend on its x, y, which the observation
-             omits). Sec. 5.4 blames the large ratios' drop on this error. Loads seed 0's
+             omits). Sec. 5.4 blames the large ratios' drop on this error. Loads the run's
              cached ensembles, or trains them (minutes) when the cache is missing;
   returns    (with the run's final.json) R^2 over all tasks of a linear fit of the per-task
              final returns on the task parameters: a policy that ignores the task behaves

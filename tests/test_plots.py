@@ -570,16 +570,22 @@ def test_schedule_check_finds_the_shortest_evaluation_within_one_paper_std(tmp_p
     assert e.value.code == 2 and "no evaluation at or before 1" in capsys.readouterr().err
 
 
-def test_probe_return_fit_finds_a_task_blind_ant_walking_one_way(tmp_path, capsys):
-    """bench/probe_representations.py on a committed result (final.json only): per-task returns
-    300 cos(theta - 90 deg) + 20, what a policy that walks north on every task earns, fit with
-    R^2 1, A 300 and phi 90; returns alike on every task fit with R^2 near 0."""
+def load_probe():
+    """bench/probe_representations.py as a module (bench/ is not a package)."""
     import importlib.util
-    import envs
     spec = importlib.util.spec_from_file_location(
         "probe", Path(__file__).resolve().parents[1] / "bench" / "probe_representations.py")
     probe = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(probe)
+    return probe
+
+
+def test_probe_return_fit_finds_a_task_blind_ant_walking_one_way(tmp_path, capsys):
+    """bench/probe_representations.py on a committed result (final.json only): per-task returns
+    300 cos(theta - 90 deg) + 20, what a policy that walks north on every task earns, fit with
+    R^2 1, A 300 and phi 90; returns alike on every task fit with R^2 near 0."""
+    import envs
+    probe = load_probe()
     theta = np.array([t["direction"] for t in envs.get_family("ant_dir").tasks])
     blind = (300 * np.cos(theta - np.pi / 2) + 20).tolist()
     w, c, r2 = probe.return_fit(blind, envs.task_codes("ant_dir"))
@@ -615,18 +621,14 @@ def test_probe_return_fit_finds_a_task_blind_ant_walking_one_way(tmp_path, capsy
 def test_probe_simulates_ant_dir_rewards_from_observations_alone():
     """--model-error's truth: one step simulated from an observation (x, y set to 0) gives the
     reward the env gave there, for any task, and a different reward for another direction."""
-    import importlib.util
     import envs
-    spec = importlib.util.spec_from_file_location(
-        "probe", Path(__file__).resolve().parents[1] / "bench" / "probe_representations.py")
-    probe = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(probe)
+    probe = load_probe()
     fam = envs.get_family("ant_dir")
     env = fam.make(3)
     obs, _ = env.reset(seed=1)
     rng = np.random.default_rng(0)
     rows = []
-    for _ in range(30):  # the ant wanders off the origin, so x, y matter if anything does
+    for _ in range(30):  # reset noise and the steps put the ant off x = y = 0
         a = rng.uniform(-1, 1, 8).astype(np.float32)
         nxt, r, term, _, _ = env.step(a)
         rows.append((obs, a, r))
