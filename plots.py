@@ -7,7 +7,8 @@ Reads only what gentle.py and baselines.py write, `<root>/<env>/<algo>/<tag>/see
     Table 1   given-context and one-shot, all     tables/table1.md, tables/table1_ci.md
               families, FOCAL/CORRO/BOReL/GENTLE  (bootstrap intervals)
     Table 3   GENTLE variants, one-shot           tables/table3.md
-    Table 4   context data expert/medium/mixed    tables/table4.md
+    Table 4   context data expert/medium/mixed    tables/table4.md, tables/table4_ci.md
+              of the encoder, one-shot            (bootstrap intervals)
     Fig. t-SNE (Sec. 5.3)  z from online context  figures/tsne_<env>.png
               on the test tasks
     Fig. ratio (Sec. 5.4)  K1:K2 = 1:0 ... 1:15   figures/ratio_<env>.png, tables/ratio.md
@@ -263,7 +264,7 @@ SPLITS = ("train", "test")
 PROTOCOLS = ("given_context", "one_shot")
 PROTOCOL_NAMES = {"given_context": "given-context", "one_shot": "one-shot"}
 MISSING = "missing"
-BOOT_REPS = 2000  # bootstrap replicates of tables/table1_ci.md
+BOOT_REPS = 2000  # bootstrap replicates of tables/table1_ci.md and table4_ci.md
 
 
 def family_defaults(env: str) -> dict:
@@ -617,6 +618,13 @@ def ci_text(runs: list[Run], metric: str) -> str:
     return f"{m:.2f} [{lo:.2f}, {hi:.2f}] (n={len(runs)})"
 
 
+STD_STAT = "mean ± sample standard deviation (ddof=1) over seeds"
+CI_STAT = (f"mean over seeds and tasks [95 % percentile interval of a stratified bootstrap, "
+           f"{BOOT_REPS} replicates: per task, the seeds' returns (final.json's per_task) "
+           f"resampled with replacement; with 2-3 seeds it understates the spread more seeds "
+           f"would show]")
+
+
 def paper_text(ms: tuple | None) -> str:
     return "n/a" if ms is None else f"{ms[0]:.2f} ± {ms[1]:.2f}"
 
@@ -629,8 +637,7 @@ def md_table(header: list, rows: list) -> str:
     return "\n".join(lines + ["| " + " | ".join(map(str, r)) + " |" for r in rows])
 
 
-def caption(counted: str, paper: str | None,
-            stat: str = "mean ± sample standard deviation (ddof=1) over seeds") -> str:
+def caption(counted: str, paper: str | None, stat: str = STD_STAT) -> str:
     """`paper`: what the "paper" columns hold (None: the table has none)."""
     return (f"Return of the last checkpoint (final.json): {stat}, n = number of seeds. "
             f"Counted: finished runs of exactly "
@@ -656,10 +663,7 @@ def table1(cells, runs, counted, ci: bool = False) -> str:
     """Table 1; `ci`: each cell the mean with a 95 % stratified-bootstrap interval over the
     seeds' per-task returns (tables/table1_ci.md) instead of mean ± std."""
     cell = ci_text if ci else cell_text
-    stat = (f"mean over seeds and tasks [95 % percentile interval of a stratified bootstrap, "
-            f"{BOOT_REPS} replicates: per task, the seeds' returns (final.json's per_task) "
-            f"resampled with replacement; with 2-3 seeds it understates the spread more seeds "
-            f"would show]") if ci else "mean ± sample standard deviation (ddof=1) over seeds"
+    stat = CI_STAT if ci else STD_STAT
     out = ["# Table 1: FOCAL, CORRO, BOReL and GENTLE on all families" +
            (", bootstrap intervals" if ci else ""), "",
            caption(counted, "the paper's Table 1", stat) + " Cheetah-Dir has no separate test "
@@ -713,11 +717,15 @@ def ablation_envs(cells, variants_of) -> list:
         cells.get(v.key(e)) for v in variants_of(e) if v.key(e) not in default(e))]
 
 
-def table4(cells, runs, counted) -> str:
-    out = ["# Table 4: context data of the encoder (expert / medium / mixed), one-shot", "",
-           caption(counted, "the paper's Table 4 (Ant-Dir only)") + " `context_data` sets the "
-           "encoder's data only; the policy always learns from the expert data. Expert = the "
-           "same runs as Table 1."]
+def table4(cells, runs, counted, ci: bool = False) -> str:
+    """Table 4; `ci`: bootstrap intervals as in table1 (tables/table4_ci.md)."""
+    cell = ci_text if ci else cell_text
+    stat = CI_STAT if ci else STD_STAT
+    out = ["# Table 4: context data of the encoder (expert / medium / mixed), one-shot" +
+           (", bootstrap intervals" if ci else ""), "",
+           caption(counted, "the paper's Table 4 (Ant-Dir only)", stat) + " `context_data` "
+           "sets the encoder's data only; the policy always learns from the expert data. "
+           "Expert = the same runs as Table 1."]
     keys = set()
     for env in ablation_envs(cells, GRIDS["table4"][1]):
         header = ["Algorithm", "Task set"]
@@ -730,7 +738,7 @@ def table4(cells, runs, counted) -> str:
                 for k in CONTEXT_KINDS:
                     key = V(a, context_data=k).key(env)
                     keys.add(key)
-                    row += [cell_text(cells.get(key, []), f"{ABLATION_PROTOCOL}_{split}"),
+                    row += [cell(cells.get(key, []), f"{ABLATION_PROTOCOL}_{split}"),
                             paper_text(paper_value(PAPER_TABLE4.get(env, {}),
                                                    PAPER_TABLE4_COLUMNS, (a, split), k))]
                 rows.append(row)
@@ -1114,6 +1122,7 @@ def make_all(cfg: PlotConfig) -> dict:
         "table1_ci": table1(cells, runs, counted, ci=True),
         "table3": table3(cells, runs, counted),
         "table4": table4(cells, runs, counted),
+        "table4_ci": table4(cells, runs, counted, ci=True),
         "ratio": ablation_table(cells, runs, counted, "ratio", "K1:K2 sampling ratio, GENTLE",
                                 "ratio"),
         "tasks": ablation_table(cells, runs, counted, "tasks", "Number of training tasks, "

@@ -26,7 +26,11 @@ figures behind docs/baselines.md's CORRO discussion). For each run directory (wi
              final returns on the task parameters: a policy that ignores the task behaves
              alike everywhere, so on ant_dir it walks one way and returns A cos(theta - phi) + c
              (R^2 near 1, A and phi printed); a task-following one returns alike on every task.
-             On ant_dir it also lists the tasks (id, direction) whose return is below 0.
+             On ant_dir it also lists the tasks (id, direction) whose return is below 0;
+  context    (where data/<env>/medium.npz, mixed.npz exist; Table 4) z of the training tasks
+             from the medium / mixed behaviour policies' context: their spread, how far their
+             centroids lie from the expert-context ones (in units of the distance between
+             tasks), and mean |pi(s, z) - a_data| on expert states with such a z.
 
     python bench/probe_representations.py runs/point_robot/corro/TAG/seed0 [more run dirs]
     python bench/probe_representations.py runs/.../seed0/ckpt_it50.pt  (a checkpoint file)
@@ -36,6 +40,7 @@ figures behind docs/baselines.md's CORRO discussion). For each run directory (wi
 import argparse
 import json
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -44,6 +49,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import baselines  # noqa: E402
 import bookkeeping as bk  # noqa: E402
+import collect  # noqa: E402
 import envs  # noqa: E402
 import gentle  # noqa: E402
 import plots  # noqa: E402
@@ -81,6 +87,22 @@ def return_fit(returns, codes):
     return sol[:-1], float(sol[-1]), float(r_squared(A @ sol, r))
 
 
+def spread(zs):
+    """zs [T, S, m], S draws of z per task -> (RMS within-task spread, centroids [T, m], mean
+    distance between centroids)."""
+    cent = zs.mean(1)
+    off = ~torch.eye(len(cent), dtype=torch.bool)
+    return zs.var(1).sum(-1).mean().sqrt(), cent, torch.cdist(cent, cent)[off].mean()
+
+
+def centroid_shift(ref, other):
+    """Mean distance of each task's centroid in `other` [T, m] from its centroid in `ref`
+    [T, m], in units of ref's mean distance between tasks (0: context-independent z; about 1:
+    as far as another task)."""
+    off = ~torch.eye(len(ref), dtype=torch.bool)
+    return float((other - ref).norm(dim=-1).mean() / torch.cdist(ref, ref)[off].mean())
+
+
 def final_of(run: Path, n_train: int) -> dict:
     """final.json's per-task returns, train read as plots.py reads them (the n tasks trained on)."""
     return plots.trained_tasks_only(json.loads((run / "final.json").read_text()),
@@ -113,19 +135,18 @@ def probe(run: Path, n: int = 2000):
     T = len(d.task_ids)
     rows = torch.arange(T)
 
-    def z_of(C):  # z of every training task from C random expert transitions -> [T, m]
-        return agent.infer_z(gentle.context_of(d.gather(rows, d.index(rows, C)), use_next))
+    def z_of(C, src=d):  # z of every training task from C random transitions of src -> [T, m]
+        return agent.infer_z(gentle.context_of(src.gather(rows, src.index(rows, C)), use_next))
 
     it = torch.load(run if run.is_file() else run / "ckpt.pt", map_location="cpu",
                     weights_only=False)["iteration"]
     print(f"{run} ({agent.algo}, {cfg.run.env}, {T} training tasks, iteration {it})")
     for C in (fam.max_steps, cfg.schedule.context):
         zs = torch.stack([z_of(C) for _ in range(200)], 1)                   # [T, 200, m]
-        within = zs.var(1).sum(-1).mean().sqrt()
-        cent = zs.mean(1)
-        between = torch.cdist(cent, cent)[~torch.eye(T, dtype=torch.bool)].mean()
+        within, cent, between = spread(zs)
         print(f"  z spread, C={C}: within-task {within:.3f}, between centroids {between:.3f}"
               f" (ratio {within / between:.3f}), mean |z| {cent.norm(dim=-1).mean():.3f}")
+    cent_expert = cent                          # [T, m], the centroids at the training context
     z = z_of(cfg.schedule.context)                                           # [T, m]
     if set(data["eval_test"].task_ids) - set(d.task_ids):
         # are the task's parameters a linear function of z, beyond the training tasks?
@@ -144,10 +165,9 @@ def probe(run: Path, n: int = 2000):
             # where the same task's expert context puts it?
             zo = torch.as_tensor(np.load(run / "z_test.npz")["z"]).double().mean(1)  # [T_test, m]
             r2o = r_squared(with_bias(zo) @ w, g)
-            off = ~torch.eye(len(zo), dtype=torch.bool)
-            shift = (zo - z_test).norm(dim=-1).mean() / torch.cdist(z_test, z_test)[off].mean()
             print(f"  online z (z_test.npz): task probe R^2 {r2o:.3f}; mean distance from the "
-                  f"same task's expert-context z {shift:.2f} x that between test tasks")
+                  f"same task's expert-context z {centroid_shift(z_test, zo):.2f} x that "
+                  f"between test tasks")
     b = d.sample(rows, n)
     expand = lambda zz: zz[:, None].expand(-1, n, -1)  # noqa: E731
     for name, zz in (("own z", z), ("other task's z", z.roll(1, 0)),
@@ -176,6 +196,23 @@ def probe(run: Path, n: int = 2000):
     if not run.is_file() and (run / "final.json").exists():  # the last checkpoint's returns
         print_return_fit(final_of(run, len(d.task_ids)), cfg.run.env, list(d.task_ids),
                          list(data["eval_test"].task_ids))
+    # Table 4: does z depend on who collected the context? The same tasks' context from the
+    # medium / mixed behaviour policies against the expert context of the z spread lines. On a
+    # forked RNG, so that the other figures (and --model-error's) draw what they drew without it
+    with torch.random.fork_rng():
+        for kind in collect.DATA_KINDS[1:]:
+            if not collect.dataset_paths(cfg.run.data_dir, cfg.run.env, kind)[0].exists():
+                continue
+            other = gentle.load_data(replace(cfg, data=replace(cfg.data, context_data=kind)), fam,
+                                     torch.device("cpu"))["ctx"]
+            zk = torch.stack([z_of(cfg.schedule.context, other) for _ in range(200)], 1)
+            within, cent_k, between = spread(zk)
+            a = policy(b["obs"], expand(zk[:, 0]), deterministic=True)  # one draw, as "own z"
+            print(f"  {kind} context, C={cfg.schedule.context}: within-task {within:.3f}, between "
+                  f"centroids {between:.3f} (ratio {within / between:.3f}); its centroids "
+                  f"{centroid_shift(cent_expert, cent_k):.2f} x the expert between-task distance "
+                  f"from the expert-context ones; |pi - a_data| with its z "
+                  f"{(a - b['act']).abs().mean():.3f}")
 
 
 def ant_dir_rewards(env, obs: np.ndarray, act: np.ndarray) -> np.ndarray:

@@ -146,6 +146,14 @@ def test_table1_ci_cells(made):
     assert "stratified bootstrap" in t["table1_ci"]
 
 
+def test_table4_ci_cells(made):
+    _, _, t = made
+    focal = row(t["table4_ci"], "FOCAL", "Test")   # Ant-Dir medium; one-shot test = value + 3
+    lo, hi = plots.stratified_bootstrap(np.array([[v - 1, v + 1] * 5 for v in (103, 104)]))
+    assert focal[4] == f"{103.5:.2f} [{lo:.2f}, {hi:.2f}] (n=2)" and focal[5] == "124.58 ± 58.95"
+    assert focal[2] == plots.MISSING and "stratified bootstrap" in t["table4_ci"]
+
+
 def test_missing_cells_are_marked_and_paper_numbers_stand_beside(made):
     _, _, t = made
     r = row(t["table1"], "Point-Robot", "Train")
@@ -616,6 +624,23 @@ def test_probe_return_fit_finds_a_task_blind_ant_walking_one_way(tmp_path, capsy
     with pytest.raises(SystemExit) as e:
         probe.main([str(tmp_path / "nothing")])
     assert e.value.code == 2 and "no ckpt.pt or final.json" in capsys.readouterr().err
+
+
+def test_probe_spread_and_centroid_shift_are_in_units_of_the_distance_between_tasks():
+    """The probe's z geometry: within-task RMS spread, and how far one context's task
+    centroids lie from another's, over the mean distance between tasks."""
+    import torch
+    probe = load_probe()
+    ref = torch.tensor([[0.0, 0.0], [2.0, 0.0], [0.0, 2.0]])           # 3 task centroids
+    between = (2 + 2 + 8 ** 0.5) / 3
+    zs = ref[:, None] + torch.tensor([[1.0, 0.0], [-1.0, 0.0]])[None]  # 2 draws per task
+    within, cent, b = probe.spread(zs)
+    assert float(within) == pytest.approx(2 ** 0.5) and float(b) == pytest.approx(between)
+    torch.testing.assert_close(cent, ref)
+    assert probe.centroid_shift(ref, ref) == 0.0
+    assert probe.centroid_shift(ref, ref + torch.tensor([0.3, 0.4])) == \
+        pytest.approx(0.5 / between)
+    assert probe.centroid_shift(ref, ref.roll(1, 0)) == pytest.approx(1.0, rel=0.2)
 
 
 def test_probe_simulates_ant_dir_rewards_from_observations_alone():
