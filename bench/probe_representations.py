@@ -87,20 +87,23 @@ def return_fit(returns, codes):
     return sol[:-1], float(sol[-1]), float(r_squared(A @ sol, r))
 
 
+def mean_between(cent):
+    """cent [T, m] -> the mean distance between two different tasks' centroids."""
+    return torch.cdist(cent, cent)[~torch.eye(len(cent), dtype=torch.bool)].mean()
+
+
 def spread(zs):
     """zs [T, S, m], S draws of z per task -> (RMS within-task spread, centroids [T, m], mean
     distance between centroids)."""
     cent = zs.mean(1)
-    off = ~torch.eye(len(cent), dtype=torch.bool)
-    return zs.var(1).sum(-1).mean().sqrt(), cent, torch.cdist(cent, cent)[off].mean()
+    return zs.var(1).sum(-1).mean().sqrt(), cent, mean_between(cent)
 
 
 def centroid_shift(ref, other):
     """Mean distance of each task's centroid in `other` [T, m] from its centroid in `ref`
     [T, m], in units of ref's mean distance between tasks (0: context-independent z; about 1:
     as far as another task)."""
-    off = ~torch.eye(len(ref), dtype=torch.bool)
-    return float((other - ref).norm(dim=-1).mean() / torch.cdist(ref, ref)[off].mean())
+    return float((other - ref).norm(dim=-1).mean() / mean_between(ref))
 
 
 def final_of(run: Path, n_train: int) -> dict:

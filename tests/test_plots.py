@@ -640,7 +640,7 @@ def test_probe_spread_and_centroid_shift_are_in_units_of_the_distance_between_ta
     assert probe.centroid_shift(ref, ref) == 0.0
     assert probe.centroid_shift(ref, ref + torch.tensor([0.3, 0.4])) == \
         pytest.approx(0.5 / between)
-    assert probe.centroid_shift(ref, ref.roll(1, 0)) == pytest.approx(1.0, rel=0.2)
+    assert probe.centroid_shift(ref, ref.roll(1, 0)) == pytest.approx(1.0)  # each off by one task
 
 
 def test_probe_simulates_ant_dir_rewards_from_observations_alone():
