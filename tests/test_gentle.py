@@ -518,6 +518,8 @@ def test_data_hash_names_the_datasets_and_the_dynamics_cache(tiny_data, tmp_path
     cached model never serves other data."""
     data_dir = tmp_path / "data"
     shutil.copytree(tiny_data, data_dir)
+    for cached in (data_dir / "point_robot").glob("dynamics_*.pt"):
+        cached.unlink()                  # caches other tests left in the shared fixture
     cfg, fam, data, _ = setup(data_dir, context_data="medium")
     sha = lambda d: hashlib.sha1(d.packed.numpy().tobytes()).hexdigest()[:10]  # noqa: E731
     assert bk.fingerprint(data["ctx"].packed) == sha(data["ctx"])
