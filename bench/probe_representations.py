@@ -26,6 +26,8 @@ figures behind docs/baselines.md's CORRO discussion). For each run directory (wi
              final returns on the task parameters: a policy that ignores the task behaves
              alike everywhere, so on ant_dir it walks one way and returns A cos(theta - phi) + c
              (R^2 near 1, A and phi printed); a task-following one returns alike on every task.
+             Skipped where the tasks are no more than the unknowns (hopper / walker: 20 tasks,
+             41 / 65 parameters), which any returns would fit with R^2 1.
              On ant_dir it also lists the tasks (id, direction) whose return is below 0;
   context    (where data/<env>/medium.npz, mixed.npz exist; Table 4) z of the training tasks
              from the medium / mixed behaviour policies' context: their spread, how far their
@@ -117,6 +119,10 @@ def print_return_fit(per_task: dict, env: str, train_ids: list, test_ids: list):
     new_test = test_ids != train_ids  # cheetah_dir tests on its training tasks
     for proto in ("given_context", "one_shot"):
         ret = per_task[f"{proto}_train"] + (per_task[f"{proto}_test"] if new_test else [])
+        if len(ret) <= codes.shape[1] + 1:  # an in-sample fit with as many unknowns fits anything
+            print(f"  returns, {proto:>13}: no linear fit ({len(ret)} tasks, "
+                  f"{codes.shape[1]} task parameters + 1 unknowns)")
+            continue
         w, c, r2 = return_fit(ret, codes[train_ids + (test_ids if new_test else [])])
         line = f"  returns, {proto:>13}: linear fit on the task parameters R^2 {r2:.3f}, c {c:.1f}"
         if env == "ant_dir":  # w = A (cos phi, sin phi)

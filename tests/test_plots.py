@@ -621,6 +621,16 @@ def test_probe_return_fit_finds_a_task_blind_ant_walking_one_way(tmp_path, capsy
     probe.main([str(d4)])
     assert "given_context: linear fit on the task parameters R^2 1.000, c 20.0, A 300.0" in \
         capsys.readouterr().out
+    # hopper_params: 20 tasks, 41 parameters: any returns fit exactly, so no fit is printed
+    dh = write_run(tmp_path, resolved("hopper_params"), 200.0)
+    fh = json.loads((dh / "final.json").read_text())
+    fh["per_task"] = {f"{p}_{s}": [float(i) for i in range(10)]
+                      for p in ("given_context", "one_shot") for s in ("train", "test")}
+    (dh / "final.json").write_text(json.dumps(fh))
+    probe.main([str(dh)])
+    out = capsys.readouterr().out
+    assert "one_shot: no linear fit (20 tasks, 41 task parameters + 1 unknowns)" in out
+    assert "R^2" not in out
     with pytest.raises(SystemExit) as e:
         probe.main([str(tmp_path / "nothing")])
     assert e.value.code == 2 and "no ckpt.pt or final.json" in capsys.readouterr().err
