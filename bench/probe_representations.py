@@ -117,18 +117,18 @@ def final_of(run: Path, n_train: int) -> dict:
 def print_return_fit(per_task: dict, env: str, train_ids: list, test_ids: list):
     codes = envs.task_codes(env)
     new_test = test_ids != train_ids  # cheetah_dir tests on its training tasks
+    ids = train_ids + (test_ids if new_test else [])
     for proto in ("given_context", "one_shot"):
         ret = per_task[f"{proto}_train"] + (per_task[f"{proto}_test"] if new_test else [])
-        if len(ret) <= codes.shape[1] + 1:  # an in-sample fit with as many unknowns fits anything
-            print(f"  returns, {proto:>13}: no linear fit ({len(ret)} tasks, "
+        if len(ids) <= codes.shape[1] + 1:  # an in-sample fit with as many unknowns fits anything
+            print(f"  returns, {proto:>13}: no linear fit ({len(ids)} tasks, "
                   f"{codes.shape[1]} task parameters + 1 unknowns)")
             continue
-        w, c, r2 = return_fit(ret, codes[train_ids + (test_ids if new_test else [])])
+        w, c, r2 = return_fit(ret, codes[ids])
         line = f"  returns, {proto:>13}: linear fit on the task parameters R^2 {r2:.3f}, c {c:.1f}"
         if env == "ant_dir":  # w = A (cos phi, sin phi)
             phi = torch.rad2deg(torch.atan2(w[1], w[0])) % 360
             line += f", A {w.norm():.1f}, phi {phi:.0f} deg"
-            ids = train_ids + (test_ids if new_test else [])
             deg = np.degrees(np.arctan2(codes[ids, 1], codes[ids, 0])) % 360
             below = [f"{i} ({a:.0f} deg)" for i, a, x in zip(ids, deg, ret) if x < 0]
             line += f"; below 0 (walking away): {', '.join(below) or 'none'}"
