@@ -11,7 +11,9 @@ figures behind docs/baselines.md's CORRO discussion). For each run directory (wi
              envs.task_codes gives them: point_robot's goal, cheetah_vel's speed, ant_dir's
              (cos, sin) of the angle, hopper / walker's log-multipliers); with the run's
              z_test.npz, the same map's R^2 on the test tasks' z from online context (collected
-             by the meta-policy, Sec. 5.3) and how far those lie from the expert-context z;
+             by the meta-policy, Sec. 5.3) and how far those lie from the expert-context z.
+             Where the training tasks are no more than z's dimensions + 1 (hopper / walker:
+             10 tasks, latent 10) the fit interpolates them, the least-norm one, and says so;
   negatives  (CORRO with the CVAE) how far the CVAE's negative rewards fall from the anchor's
              reward, and, on point_robot, how far the true rewards of the other training tasks
              at the same (s, a) do (r = -||s' - goal||);
@@ -89,6 +91,16 @@ def return_fit(returns, codes):
     return sol[:-1], float(sol[-1]), float(r_squared(A @ sol, r))
 
 
+def task_probe(z, codes, z_test, codes_test):
+    """Least squares codes [T, d] ~ z [T, m] @ W + b -> (W [m + 1, d], R^2 on z_test [n, m],
+    codes_test [n, d], exact). exact: T <= m + 1, so the fit interpolates the training tasks
+    (the least-norm interpolant) and its test R^2 is all that says anything about the map."""
+    A = with_bias(z)
+    w = torch.linalg.lstsq(A, torch.as_tensor(codes, dtype=torch.float64)).solution
+    g = torch.as_tensor(codes_test, dtype=torch.float64)
+    return w, float(r_squared(with_bias(z_test) @ w, g)), len(A) <= A.shape[1]
+
+
 def mean_between(cent):
     """cent [T, m] -> the mean distance between two different tasks' centroids."""
     return torch.cdist(cent, cent)[~torch.eye(len(cent), dtype=torch.bool)].mean()
@@ -164,11 +176,12 @@ def probe(run: Path, n: int = 2000):
         ctx_t = dt.gather(rt, dt.index(rt, cfg.schedule.context))
         z_test = agent.infer_z(gentle.context_of(ctx_t, use_next))
         codes = torch.as_tensor(envs.task_codes(cfg.run.env), dtype=torch.float64)  # [n, d]
-        w = torch.linalg.lstsq(with_bias(z), codes[d.task_ids]).solution     # [m+1, d]
         g = codes[dt.task_ids]
-        r2 = r_squared(with_bias(z_test) @ w, g)
+        w, r2, exact = task_probe(z, codes[d.task_ids], z_test, g)           # w [m+1, d]
         print(f"  task probe: linear z -> task parameters fitted on the {T} training tasks, "
-              f"R^2 on the {len(dt.task_ids)} test tasks {r2:.3f}")
+              f"R^2 on the {len(dt.task_ids)} test tasks {r2:.3f}"
+              + (f" (an exact fit: {T} tasks, {z.shape[1] + 1} unknowns per parameter; "
+                 "the least-norm one)" if exact else ""))
         if not run.is_file() and (run / "z_test.npz").exists():
             # Sec. 5.3's z, from context the meta-policy collected itself (z = 0): does it land
             # where the same task's expert context puts it?

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 import baselines
 import bookkeeping as bk
@@ -634,6 +635,23 @@ def test_probe_return_fit_finds_a_task_blind_ant_walking_one_way(tmp_path, capsy
     with pytest.raises(SystemExit) as e:
         probe.main([str(tmp_path / "nothing")])
     assert e.value.code == 2 and "no ckpt.pt or final.json" in capsys.readouterr().err
+
+
+def test_probe_task_probe_recovers_a_linear_code_and_flags_an_exact_fit():
+    """The task probe's map z -> task parameters: codes linear in 5-dim z are recovered on new
+    tasks (R^2 1) from 10 training tasks, an overdetermined fit; with 10-dim z and 10 tasks
+    the fit interpolates the training tasks and is flagged exact."""
+    probe = load_probe()
+    gen = torch.Generator().manual_seed(0)
+    W = torch.randn(5, 3, generator=gen, dtype=torch.float64)
+    z, zt = torch.randn(10, 5, generator=gen), torch.randn(4, 5, generator=gen)
+    w, r2, exact = probe.task_probe(z, z.double() @ W + 1.0, zt, zt.double() @ W + 1.0)
+    assert not exact and r2 == pytest.approx(1.0) and w.shape == (6, 3)
+    z10, g = torch.randn(10, 10, generator=gen), torch.randn(10, 3, generator=gen)
+    w, r2, exact = probe.task_probe(z10, g, z10[:4], g[:4])  # the training tasks themselves
+    assert exact and r2 == pytest.approx(1.0)
+    _, r2_new, _ = probe.task_probe(z10, g, torch.randn(4, 10, generator=gen), g[:4])
+    assert r2_new < 0.9  # unrelated codes: the interpolant says nothing of new tasks
 
 
 def test_probe_spread_and_centroid_shift_are_in_units_of_the_distance_between_tasks():
