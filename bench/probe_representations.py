@@ -83,6 +83,10 @@ def r_squared(pred, target):  # [n, d] or [n]: 1 - residual / total sum of squar
     return 1 - ((pred - target) ** 2).sum() / ((target - target.mean(0)) ** 2).sum()
 
 
+def interpolates(A):  # A [n, k] with its bias column: as many unknowns as rows fit any target
+    return len(A) <= A.shape[1]
+
+
 def return_fit(returns, codes):
     """Least squares returns [n] ~ codes [n, d] @ w + c -> (w [d], c, R^2)."""
     A = with_bias(codes)
@@ -92,13 +96,13 @@ def return_fit(returns, codes):
 
 
 def task_probe(z, codes, z_test, codes_test):
-    """Least squares codes [T, d] ~ z [T, m] @ W + b -> (W [m + 1, d], R^2 on z_test [n, m],
-    codes_test [n, d], exact). exact: T <= m + 1, so the fit interpolates the training tasks
-    (the least-norm interpolant) and its test R^2 is all that says anything about the map."""
+    """Least squares codes [T, d] ~ z [T, m] @ W + b, scored on new tasks (z_test [n, m],
+    codes_test [n, d]) -> (W [m + 1, d], R^2 on the new tasks, exact). exact: T <= m + 1, the
+    fit interpolates the training tasks (the least-norm interpolant)."""
     A = with_bias(z)
     w = torch.linalg.lstsq(A, torch.as_tensor(codes, dtype=torch.float64)).solution
     g = torch.as_tensor(codes_test, dtype=torch.float64)
-    return w, float(r_squared(with_bias(z_test) @ w, g)), len(A) <= A.shape[1]
+    return w, float(r_squared(with_bias(z_test) @ w, g)), interpolates(A)
 
 
 def mean_between(cent):
@@ -132,7 +136,7 @@ def print_return_fit(per_task: dict, env: str, train_ids: list, test_ids: list):
     ids = train_ids + (test_ids if new_test else [])
     for proto in ("given_context", "one_shot"):
         ret = per_task[f"{proto}_train"] + (per_task[f"{proto}_test"] if new_test else [])
-        if len(ids) <= codes.shape[1] + 1:  # an in-sample fit with as many unknowns fits anything
+        if interpolates(with_bias(codes[ids])):  # an in-sample R^2 would be 1 whatever the returns
             print(f"  returns, {proto:>13}: no linear fit ({len(ids)} tasks, "
                   f"{codes.shape[1]} task parameters + 1 unknowns)")
             continue

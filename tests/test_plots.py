@@ -648,7 +648,7 @@ def test_probe_task_probe_recovers_a_linear_code_and_flags_an_exact_fit():
     w, r2, exact = probe.task_probe(z, z.double() @ W + 1.0, zt, zt.double() @ W + 1.0)
     assert not exact and r2 == pytest.approx(1.0) and w.shape == (6, 3)
     z10, g = torch.randn(10, 10, generator=gen), torch.randn(10, 3, generator=gen)
-    w, r2, exact = probe.task_probe(z10, g, z10[:4], g[:4])  # the training tasks themselves
+    _, r2, exact = probe.task_probe(z10, g, z10[:4], g[:4])  # the training tasks themselves
     assert exact and r2 == pytest.approx(1.0)
     _, r2_new, _ = probe.task_probe(z10, g, torch.randn(4, 10, generator=gen), g[:4])
     assert r2_new < 0.9  # unrelated codes: the interpolant says nothing of new tasks
