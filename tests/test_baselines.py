@@ -279,19 +279,20 @@ def test_end_to_end_outputs(tiny_data, tmp_path, monkeypatch, algo):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("extra", [{}, {"encoder_pretrain": 20}])
-def test_resume_equals_uninterrupted(tiny_data, tmp_path, extra, monkeypatch):
-    kw = dict(algo="corro", data_dir=str(tiny_data), **TINY, **extra)
+@pytest.mark.parametrize("algo,extra", [("corro", {}), ("corro", {"encoder_pretrain": 20}),
+                                        ("borel", {"encoder_pretrain": 20})])
+def test_resume_equals_uninterrupted(tiny_data, tmp_path, algo, extra, monkeypatch):
+    kw = dict(algo=algo, data_dir=str(tiny_data), **TINY, **extra)
     final = baselines.train(baselines.make_config(out_dir=str(tmp_path / "a"), **kw))
     cfg_b = baselines.make_config(out_dir=str(tmp_path / "b"), **kw)
     with pytest.raises(KeyboardInterrupt):
         kill_at_step(monkeypatch, 30, lambda: baselines.train(cfg_b))
-    run_b = tmp_path / "b/point_robot/corro/default/seed0"
+    run_b = tmp_path / f"b/point_robot/{algo}/default/seed0"
     assert torch.load(run_b / "ckpt.pt", weights_only=False)["iteration"] == 2
     assert outcome(baselines.train(cfg_b)) == outcome(final)
     strip_times = lambda p: [r.rsplit(",", 2)[0] for r in p.read_text().splitlines()]  # noqa
     assert strip_times(run_b / "metrics.csv") == strip_times(
-        tmp_path / "a/point_robot/corro/default/seed0/metrics.csv")
+        tmp_path / f"a/point_robot/{algo}/default/seed0/metrics.csv")
 
 
 @pytest.mark.slow
