@@ -79,7 +79,7 @@ class PlotConfig:
     tsne_perplexity: float = 30.0   # sklearn's default; capped below the number of points
     commands: list = field(default_factory=list)  # grids to print commands for (GRIDS)
     seeds: str = "plan"             # --commands: plan (PLAN_SEEDS), N (seeds 0..N-1) or 0-3,7
-    envs: str = ""                  # --commands: comma list of families ("": the grid's own)
+    envs: str = ""                  # --commands, figures: comma list of families ("": all)
     run_args: str = ""              # --commands: appended to every command, e.g. --device cuda
     missing: bool = False           # --commands: only runs not yet counted in root
     collect: str = ""               # copy finished runs' small files from here into root
@@ -108,7 +108,10 @@ def parse_args(argv=None) -> PlotConfig:
                         "at 4, 6, 8 tasks; point_robot at the paper's budget: 3 seeds); or N "
                         "(seeds 0..N-1, every grid and all of the paper's task counts) or a "
                         "list like 0-3,7")
-    p.add_argument("--envs", default=d.envs, help="comma list of families for --commands")
+    p.add_argument("--envs", default=d.envs,
+                   help="comma list of families: --commands prints only their runs (default: "
+                        "each grid's own); without --commands only their figures are drawn "
+                        "(t-SNE is the slow part), the tables always cover every family")
     p.add_argument("--run-args", default=d.run_args, help="appended to every printed command")
     p.add_argument("--missing", action="store_true",
                    help="--commands: only the runs that do not count yet in --root")
@@ -1139,7 +1142,9 @@ def make_all(cfg: PlotConfig) -> dict:
         written_tables.append(out / "tables" / f"{name}.md")
     figs, skipped = [], []
     fig_dir = out / "figures"
-    for env in FAMILIES:
+    chosen = [e for e in cfg.envs.split(",") if e]
+    fig_envs = [e for e in FAMILIES if not chosen or e in chosen]  # --envs; ML1: tables only
+    for env in fig_envs:
         table1_runs = [r for a in METHODS for r in cells.get(V(a).key(env), [])]
         if table1_runs:
             fig_curves(cells, env, fig_dir / f"curves_{env}.png", figs)
@@ -1150,7 +1155,7 @@ def make_all(cfg: PlotConfig) -> dict:
         elif not figs or figs[-1].name != f"tsne_{env}.png":
             skipped.append(f"tsne_{env}.png (no z_test.npz in the counted Table 1 runs)")
     for grid, draw in (("ratio", fig_ratio), ("tasks", fig_tasks)):
-        for env in FAMILIES:
+        for env in fig_envs:
             if any(cells.get(v.key(env)) for v in GRIDS[grid][1](env)) and \
                     (env == ABLATION_ENV or env in ablation_envs(cells, GRIDS[grid][1])):
                 draw(cells, env, fig_dir / f"{grid}_{env}.png", figs)

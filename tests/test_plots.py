@@ -259,6 +259,14 @@ def test_figures_are_png_files(made):
         assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_envs_limits_the_figures_not_the_tables(made, tmp_path):
+    root, _, tables = made
+    out = plots.make_all(plots.PlotConfig(root=str(root), out=str(tmp_path), envs="ant_dir"))
+    assert {p.name for p in out["figures"]} == {"curves_ant_dir.png", "ratio_ant_dir.png",
+                                                "tasks_ant_dir.png"}
+    assert {p.stem: p.read_text() for p in out["tables"]} == tables
+
+
 def test_figures_plot_the_tables_values(made):
     """The curves are the counted seeds' mean (the table's cell at the last step); one panel
     per protocol x split, one t-SNE panel per method with one point set per test task."""
