@@ -126,7 +126,7 @@ def parse_args(argv=None) -> PlotConfig:
             parse_seeds(cfg.seeds)
     except ValueError as e:
         p.error(str(e))
-    unknown = [e for e in filter(None, cfg.envs.split(",")) if e not in FAMILIES + ML1]
+    unknown = [e for e in env_list(cfg) if e not in FAMILIES + ML1]
     if unknown:
         p.error(f"--envs {','.join(unknown)}: unknown family; choose from "
                 f"{', '.join(FAMILIES + ML1)}")
@@ -143,6 +143,11 @@ def parse_args(argv=None) -> PlotConfig:
     if cfg.tsne_per_task <= 0 or cfg.tsne_perplexity <= 0:
         p.error("--tsne-per-task and --tsne-perplexity must be positive")
     return cfg
+
+
+def env_list(cfg: PlotConfig) -> list[str]:
+    """--envs as a list ([]: not given)."""
+    return [e for e in cfg.envs.split(",") if e]
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -1142,7 +1147,7 @@ def make_all(cfg: PlotConfig) -> dict:
         written_tables.append(out / "tables" / f"{name}.md")
     figs, skipped = [], []
     fig_dir = out / "figures"
-    chosen = [e for e in cfg.envs.split(",") if e]
+    chosen = env_list(cfg)
     fig_envs = [e for e in FAMILIES if not chosen or e in chosen]  # --envs; ML1: tables only
     for env in fig_envs:
         table1_runs = [r for a in METHODS for r in cells.get(V(a).key(env), [])]
@@ -1182,7 +1187,7 @@ def main(argv=None) -> int:
         try:
             lines = grid_commands(cfg.commands,
                                   None if cfg.seeds == "plan" else parse_seeds(cfg.seeds),
-                                  [e for e in cfg.envs.split(",") if e] or None, cfg.run_args,
+                                  env_list(cfg) or None, cfg.run_args,
                                   done, cfg.budget)
         except ValueError as e:
             print(f"plots.py: error: {e}", file=sys.stderr)
