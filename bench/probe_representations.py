@@ -13,7 +13,9 @@ figures behind docs/baselines.md's CORRO discussion). For each run directory (wi
              z_test.npz, the same map's R^2 on the test tasks' z from online context (collected
              by the meta-policy, Sec. 5.3) and how far those lie from the expert-context z.
              Where the training tasks are no more than z's dimensions + 1 (hopper / walker:
-             10 tasks, latent 10) the fit interpolates them, the least-norm one, and says so;
+             10 tasks, latent 10) the fit interpolates them, the least-norm one, and says so.
+             Where the test tasks are the training tasks (cheetah_dir) there is no probe, but
+             the online z's distance from the expert-context z is still printed;
   negatives  (CORRO with the CVAE) how far the CVAE's negative rewards fall from the anchor's
              reward, and, on point_robot, how far the true rewards of the other training tasks
              at the same (s, a) do (r = -||s' - goal||);
@@ -173,27 +175,26 @@ def probe(run: Path, n: int = 2000):
               f" (ratio {within / between:.3f}), mean |z| {cent.norm(dim=-1).mean():.3f}")
     cent_expert = cent                          # [T, m], the centroids at the training context
     z = z_of(cfg.schedule.context)                                           # [T, m]
-    if set(data["eval_test"].task_ids) - set(d.task_ids):
+    dt = data["eval_test"]
+    rt = torch.arange(len(dt.task_ids))
+    z_test = agent.infer_z(gentle.context_of(dt.gather(rt, dt.index(rt, cfg.schedule.context)),
+                                             use_next))                      # [T_test, m]
+    codes = torch.as_tensor(envs.task_codes(cfg.run.env), dtype=torch.float64)  # [n, d]
+    g, w = codes[dt.task_ids], None
+    if set(dt.task_ids) - set(d.task_ids):
         # are the task's parameters a linear function of z, beyond the training tasks?
-        dt = data["eval_test"]
-        rt = torch.arange(len(dt.task_ids))
-        ctx_t = dt.gather(rt, dt.index(rt, cfg.schedule.context))
-        z_test = agent.infer_z(gentle.context_of(ctx_t, use_next))
-        codes = torch.as_tensor(envs.task_codes(cfg.run.env), dtype=torch.float64)  # [n, d]
-        g = codes[dt.task_ids]
         w, r2, exact = task_probe(z, codes[d.task_ids], z_test, g)           # w [m+1, d]
         print(f"  task probe: linear z -> task parameters fitted on the {T} training tasks, "
               f"R^2 on the {len(dt.task_ids)} test tasks {r2:.3f}"
               + (f" (an exact fit: {T} tasks, {z.shape[1] + 1} unknowns per parameter; "
                  "the least-norm one)" if exact else ""))
-        if not run.is_file() and (run / "z_test.npz").exists():
-            # Sec. 5.3's z, from context the meta-policy collected itself (z = 0): does it land
-            # where the same task's expert context puts it?
-            zo = torch.as_tensor(np.load(run / "z_test.npz")["z"]).double().mean(1)  # [T_test, m]
-            r2o = r_squared(with_bias(zo) @ w, g)
-            print(f"  online z (z_test.npz): task probe R^2 {r2o:.3f}; mean distance from the "
-                  f"same task's expert-context z {centroid_shift(z_test, zo):.2f} x that "
-                  f"between test tasks")
+    if not run.is_file() and (run / "z_test.npz").exists():
+        # Sec. 5.3's z, from context the meta-policy collected itself (z = 0): does it land
+        # where the same task's expert context puts it? (Also where test = training tasks.)
+        zo = torch.as_tensor(np.load(run / "z_test.npz")["z"]).double().mean(1)  # [T_test, m]
+        r2o = "" if w is None else f"task probe R^2 {r_squared(with_bias(zo) @ w, g):.3f}; "
+        print(f"  online z (z_test.npz): {r2o}mean distance from the same task's "
+              f"expert-context z {centroid_shift(z_test, zo):.2f} x that between test tasks")
     b = d.sample(rows, n)
     expand = lambda zz: zz[:, None].expand(-1, n, -1)  # noqa: E731
     for name, zz in (("own z", z), ("other task's z", z.roll(1, 0)),

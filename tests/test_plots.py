@@ -3,6 +3,7 @@ figures as files, the command grid, --collect and CLI errors."""
 
 import csv
 import json
+import re
 import shlex
 from pathlib import Path
 
@@ -643,6 +644,30 @@ def test_probe_return_fit_finds_a_task_blind_ant_walking_one_way(tmp_path, capsy
     with pytest.raises(SystemExit) as e:
         probe.main([str(tmp_path / "nothing")])
     assert e.value.code == 2 and "no ckpt.pt or final.json" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_probe_of_a_trained_run_places_the_online_z(tiny_data, tmp_path, capsys, monkeypatch):
+    """The probe of a checkpoint: the task probe where the test tasks are new, and the online
+    z's distance from the expert-context z also where they are the training tasks (cheetah_dir,
+    train = test), without a task probe there."""
+    gentle.train(gentle.make_config(data_dir=str(tiny_data), out_dir=str(tmp_path), iterations=2,
+                                    steps_per_iter=10, eval_every=2, relabel_size=128, batch=32,
+                                    context=32, dyn_max_epochs=3, hidden=32))
+    run = tmp_path / "point_robot/gentle/default/seed0"
+    probe = load_probe()
+    probe.main([str(run)])
+    out = capsys.readouterr().out
+    assert "task probe: linear z -> task parameters fitted on the 10 training tasks, R^2 on " \
+           "the 10 test tasks " in out
+    shift = r"mean distance from the same task's expert-context z (\d+\.\d\d) x"
+    assert re.search(r"online z \(z_test.npz\): task probe R\^2 -?\d+\.\d{3}; " + shift, out)
+    load = gentle.load_data
+    monkeypatch.setattr(gentle, "load_data",
+                        lambda *a: (lambda d: {**d, "eval_test": d["eval_train"]})(load(*a)))
+    probe.main([str(run)])
+    out = capsys.readouterr().out
+    assert "task probe" not in out and re.search(r"online z \(z_test.npz\): " + shift, out)
 
 
 def test_probe_task_probe_recovers_a_linear_code_and_flags_an_exact_fit():
