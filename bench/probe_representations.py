@@ -26,6 +26,11 @@ figures behind docs/baselines.md's CORRO discussion). For each run directory (wi
              from s (the ant's dynamics do not depend on its x, y, which the observation
              omits). Sec. 5.4 blames the large ratios' drop on this error. Loads the run's
              cached ensembles, or trains them (minutes) when the cache is missing;
+  episodes   (--episodes N) N single-episode evaluations of the training tasks per protocol,
+             at evaluation seeds 0..N-1: the first episode of gentle.evaluate's protocol, each
+             with its own online context one-shot; per task the mean and the range. A 3-episode
+             final.json cell is one draw from this spread (cheetah_dir: a task-blind policy
+             that runs either way, set by the initial state, returns +-1500 per episode);
   returns    (with the run's final.json) R^2 over all tasks of a linear fit of the per-task
              final returns on the task parameters: a policy that ignores the task behaves
              alike everywhere, so on ant_dir it walks one way and returns A cos(theta - phi) + c
@@ -42,6 +47,7 @@ figures behind docs/baselines.md's CORRO discussion). For each run directory (wi
     python bench/probe_representations.py runs/.../seed0/ckpt_it50.pt  (a checkpoint file)
     python bench/probe_representations.py results/ant_dir/*/paper/seed0  (returns only)
     python bench/probe_representations.py --model-error runs/ant_dir/gentle/ratio1-15/seed0
+    python bench/probe_representations.py --episodes 10 runs/cheetah_dir/corro/paper/seed0
 """
 import argparse
 import json
@@ -171,7 +177,7 @@ def probe(run: Path, n: int = 2000):
     for C in (fam.max_steps, cfg.schedule.context):
         zs = torch.stack([z_of(C) for _ in range(200)], 1)                   # [T, 200, m]
         within, cent, between = spread(zs)
-        print(f"  z spread, C={C}: within-task {within:.3f}, between centroids {between:.3f}"
+        print(f"  z spread, C={C}: within-task {within:.3f}, between centroids {between:.4g}"
               f" (ratio {within / between:.3f}), mean |z| {cent.norm(dim=-1).mean():.3f}")
     cent_expert = cent                          # [T, m], the centroids at the training context
     z = z_of(cfg.schedule.context)                                           # [T, m]
@@ -203,6 +209,8 @@ def probe(run: Path, n: int = 2000):
         q = critics(b["obs"], a, expand(zz)).min(0).values.mean()
         print(f"  z use, {name:>14}: |pi - a_data| {(a - b['act']).abs().mean():.3f}, "
               f"Q(s, pi) {q:.2f}")
+    a_own, a_other = (policy(b["obs"], expand(zz), deterministic=True) for zz in (z, z.roll(1, 0)))
+    print(f"  z use, |pi(own z) - pi(other task's z)| {(a_own - a_other).abs().mean():.3g}")
     q_data = critics(b["obs"], b["act"], expand(z)).min(0).values.mean()
     print(f"  z use, Q(s, a_data) with own z: {q_data:.2f}")
     cvae = getattr(agent.encoder, "cvae", None)
@@ -240,6 +248,25 @@ def probe(run: Path, n: int = 2000):
                   f"{centroid_shift(cent_expert, cent_k):.2f} x the expert between-task distance "
                   f"from the expert-context ones; |pi - a_data| with its z "
                   f"{(a - b['act']).abs().mean():.3f}")
+
+
+@torch.no_grad()
+def episode_spread(run: Path, n: int):
+    """n single-episode evaluations per protocol of the training tasks (seeds 0..n-1)."""
+    cfg, fam, agent = load_run(run)
+    data = gentle.load_data(cfg, fam, torch.device("cpu"))
+    d = data["eval_train"]
+    def one(protocol, seed):  # one-shot's stochastic actions draw from torch's RNG: seeded
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            return gentle.evaluate(agent, cfg.run.env, d.task_ids, protocol, data["norm"], d,
+                                   seed, torch.device("cpu"), episodes=1)[0]
+
+    for protocol in ("given_context", "one_shot"):
+        r = np.array([one(protocol, seed) for seed in range(n)])            # [n, T]
+        print(f"  episodes, {protocol:>13}: {n} per training task, mean (min .. max): "
+              + "; ".join(f"{t} {m:.1f} ({lo:.0f} .. {hi:.0f})" for t, m, lo, hi in
+                          zip(d.task_ids, r.mean(0), r.min(0), r.max(0))))
 
 
 def ant_dir_rewards(env, obs: np.ndarray, act: np.ndarray) -> np.ndarray:
@@ -289,14 +316,25 @@ def main(argv=None):
     p.add_argument("--model-error", action="store_true",
                    help="also the reward models' error on ego and other-task probing states "
                         "(GENTLE on ant_dir; trains the ensembles when they are not cached)")
+    p.add_argument("--episodes", type=int, default=0, metavar="N",
+                   help="also N single-episode evaluations of the training tasks per protocol "
+                        "(seeds 0..N-1): per task the mean and range, the spread that a "
+                        "3-episode final.json value is drawn from [0: none]")
     torch.set_num_threads(1)
     args = p.parse_args(argv)
+    if args.episodes < 0:
+        bk.fail(f"--episodes {args.episodes}: give a number of episodes >= 1, or 0 for none")
     for r in args.runs:
         torch.manual_seed(0)  # a run's figures do not depend on the runs probed before it
         if r.is_file() or (r / "ckpt.pt").exists():
             probe(r)
             if args.model_error:
                 model_error(r)
+            if args.episodes:
+                episode_spread(r, args.episodes)
+        elif (r / "final.json").exists() and args.episodes:
+            bk.fail(f"{r}: --episodes evaluates the policy, which needs the run's ckpt.pt "
+                    f"(runs/..., not results/...)")
         elif (r / "final.json").exists():  # a committed result: its returns only
             cfg = json.loads((r / "config.json").read_text())
             fam = envs.get_family(cfg["env"])

@@ -650,7 +650,7 @@ def test_probe_return_fit_finds_a_task_blind_ant_walking_one_way(tmp_path, capsy
 def test_probe_of_a_trained_run_places_the_online_z(tiny_data, tmp_path, capsys, monkeypatch):
     """The probe of a checkpoint: the task probe where the test tasks are new, and the online
     z's distance from the expert-context z also where they are the training tasks (cheetah_dir,
-    train = test), without a task probe there."""
+    train = test), without a task probe there; --episodes's per-task spread of returns."""
     gentle.train(gentle.make_config(data_dir=str(tiny_data), out_dir=str(tmp_path), iterations=2,
                                     steps_per_iter=10, eval_every=2, relabel_size=128, batch=32,
                                     context=32, dyn_max_epochs=3, hidden=32))
@@ -668,6 +668,28 @@ def test_probe_of_a_trained_run_places_the_online_z(tiny_data, tmp_path, capsys,
     probe.main([str(run)])
     out = capsys.readouterr().out
     assert "task probe" not in out and re.search(r"online z \(z_test.npz\): " + shift, out)
+    # --episodes: per training task the mean and range of single-episode returns, seeded
+    outs = []
+    for _ in range(2):
+        probe.main(["--episodes", "3", str(run)])
+        outs.append(capsys.readouterr().out)
+    assert outs[0] == outs[1]
+    for protocol in ("given_context", "one_shot"):
+        line = re.search(rf"episodes, +{protocol}: 3 per training task, mean \(min .. max\): "
+                         r"(.*)\n", outs[0]).group(1)
+        cells = [re.fullmatch(r"(\d+) (-?[\d.]+) \((-?\d+) .. (-?\d+)\)", c) for c in
+                 line.split("; ")]
+        assert [int(c.group(1)) for c in cells] == list(range(10))  # the training tasks
+        assert all(float(c.group(3)) - 0.5 <= float(c.group(2)) <= float(c.group(4)) + 0.5
+                   for c in cells)
+    for bad, msg in ((["--episodes", "-1", str(run)], "--episodes -1: give a number"),
+                     (["--episodes", "2", str(tmp_path / "results_only")], "needs the run's "
+                                                                           "ckpt.pt")):
+        (tmp_path / "results_only").mkdir(exist_ok=True)
+        (tmp_path / "results_only/final.json").write_text("{}")
+        with pytest.raises(SystemExit) as e:
+            probe.main(bad)
+        assert e.value.code == 2 and msg in capsys.readouterr().err
 
 
 def test_probe_task_probe_recovers_a_linear_code_and_flags_an_exact_fit():
