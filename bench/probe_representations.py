@@ -244,7 +244,7 @@ def probe(run: Path, n: int = 2000):
             within, cent_k, between = spread(zk)
             a = policy(b["obs"], expand(zk[:, 0]), deterministic=True)  # one draw, as "own z"
             print(f"  {kind} context, C={cfg.schedule.context}: within-task {within:.3f}, between "
-                  f"centroids {between:.3f} (ratio {within / between:.3f}); its centroids "
+                  f"centroids {between:.4g} (ratio {within / between:.3f}); its centroids "
                   f"{centroid_shift(cent_expert, cent_k):.2f} x the expert between-task distance "
                   f"from the expert-context ones; |pi - a_data| with its z "
                   f"{(a - b['act']).abs().mean():.3f}")
