@@ -28,7 +28,8 @@ figures behind docs/baselines.md's CORRO discussion). For each run directory (wi
              cached ensembles, or trains them (minutes) when the cache is missing;
   episodes   (--episodes N) N single-episode evaluations of the training tasks per protocol,
              at evaluation seeds 0..N-1: the first episode of gentle.evaluate's protocol, each
-             with its own online context one-shot; per task the mean and the range. A 3-episode
+             with its own online context one-shot; per task the mean, its standard error and
+             the range, and the mean over tasks with its standard error. A 3-episode
              final.json cell is one draw from this spread (cheetah_dir: a task-blind policy
              that runs either way, set by the initial state, returns +-1500 per episode);
   returns    (with the run's final.json) R^2 over all tasks of a linear fit of the per-task
@@ -264,9 +265,13 @@ def episode_spread(run: Path, n: int):
 
     for protocol in ("given_context", "one_shot"):
         r = np.array([one(protocol, seed) for seed in range(n)])            # [n, T]
-        print(f"  episodes, {protocol:>13}: {n} per training task, mean (min .. max): "
-              + "; ".join(f"{t} {m:.1f} ({lo:.0f} .. {hi:.0f})" for t, m, lo, hi in
-                          zip(d.task_ids, r.mean(0), r.min(0), r.max(0))))
+        se = r.std(0, ddof=1) / np.sqrt(n) if n > 1 else np.full(r.shape[1], np.nan)
+        m = r.mean(1)  # the mean over tasks of each seed's episodes: a final.json cell's unit
+        print(f"  episodes, {protocol:>13}: {n} per training task, mean ± s.e. (min .. max): "
+              + "; ".join(f"{t} {mt:.1f} ± {st:.1f} ({lo:.0f} .. {hi:.0f})" for t, mt, st, lo, hi
+                          in zip(d.task_ids, r.mean(0), se, r.min(0), r.max(0)))
+              + f"; over tasks {m.mean():.1f} ± "
+              + (f"{m.std(ddof=1) / np.sqrt(n):.1f}" if n > 1 else "nan"))
 
 
 def ant_dir_rewards(env, obs: np.ndarray, act: np.ndarray) -> np.ndarray:

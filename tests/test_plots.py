@@ -675,13 +675,16 @@ def test_probe_of_a_trained_run_places_the_online_z(tiny_data, tmp_path, capsys,
         outs.append(capsys.readouterr().out)
     assert outs[0] == outs[1]
     for protocol in ("given_context", "one_shot"):
-        line = re.search(rf"episodes, +{protocol}: 3 per training task, mean \(min .. max\): "
-                         r"(.*)\n", outs[0]).group(1)
-        cells = [re.fullmatch(r"(\d+) (-?[\d.]+) \((-?\d+) .. (-?\d+)\)", c) for c in
-                 line.split("; ")]
+        line = re.search(rf"episodes, +{protocol}: 3 per training task, mean ± s.e. \(min .. "
+                         r"max\): (.*)\n", outs[0]).group(1)
+        *tasks, over = line.split("; ")
+        cells = [re.fullmatch(r"(\d+) (-?[\d.]+) ± ([\d.]+) \((-?\d+) .. (-?\d+)\)", c)
+                 for c in tasks]
         assert [int(c.group(1)) for c in cells] == list(range(10))  # the training tasks
-        assert all(float(c.group(3)) - 0.5 <= float(c.group(2)) <= float(c.group(4)) + 0.5
+        assert all(float(c.group(4)) - 0.5 <= float(c.group(2)) <= float(c.group(5)) + 0.5
                    for c in cells)
+        mean_over = float(re.fullmatch(r"over tasks (-?[\d.]+) ± [\d.]+", over).group(1))
+        assert mean_over == pytest.approx(np.mean([float(c.group(2)) for c in cells]), abs=0.06)
     for bad, msg in ((["--episodes", "-1", str(run)], "--episodes -1: give a number"),
                      (["--episodes", "2", str(tmp_path / "results_only")], "needs the run's "
                                                                            "ckpt.pt")):
