@@ -257,6 +257,7 @@ def episode_spread(run: Path, n: int):
     cfg, fam, agent = load_run(run)
     data = gentle.load_data(cfg, fam, torch.device("cpu"))
     d = data["eval_train"]
+
     def one(protocol, seed):  # one-shot's stochastic actions draw from torch's RNG: seeded
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
@@ -266,7 +267,7 @@ def episode_spread(run: Path, n: int):
     for protocol in ("given_context", "one_shot"):
         r = np.array([one(protocol, seed) for seed in range(n)])            # [n, T]
         se = r.std(0, ddof=1) / np.sqrt(n) if n > 1 else np.full(r.shape[1], np.nan)
-        m = r.mean(1)  # the mean over tasks of each seed's episodes: a final.json cell's unit
+        m = r.mean(1)  # [n] the mean over tasks, as a final.json cell averages them
         print(f"  episodes, {protocol:>13}: {n} per training task, mean ± s.e. (min .. max): "
               + "; ".join(f"{t} {mt:.1f} ± {st:.1f} ({lo:.0f} .. {hi:.0f})" for t, mt, st, lo, hi
                           in zip(d.task_ids, r.mean(0), se, r.min(0), r.max(0)))
@@ -323,8 +324,8 @@ def main(argv=None):
                         "(GENTLE on ant_dir; trains the ensembles when they are not cached)")
     p.add_argument("--episodes", type=int, default=0, metavar="N",
                    help="also N single-episode evaluations of the training tasks per protocol "
-                        "(seeds 0..N-1): per task the mean and range, the spread that a "
-                        "3-episode final.json value is drawn from [0: none]")
+                        "(seeds 0..N-1): per task the mean, its standard error and the range, "
+                        "the spread that a 3-episode final.json value is drawn from [0: none]")
     torch.set_num_threads(1)
     args = p.parse_args(argv)
     if args.episodes < 0:
