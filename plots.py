@@ -4,8 +4,9 @@ Reads only what gentle.py and baselines.py write, `<root>/<env>/<algo>/<tag>/see
 {config.json, metrics.csv, final.json, z_test.npz} (ckpt.pt is never read), and writes
 
     paper                                         here (under --out, default: --root)
-    Table 1   given-context and one-shot, all     tables/table1.md, tables/table1_ci.md
-              families, FOCAL/CORRO/BOReL/GENTLE  (bootstrap intervals)
+    Table 1   given-context and one-shot, all     tables/table1.md (with each row's order
+              families, FOCAL/CORRO/BOReL/GENTLE  of the methods beside the paper's),
+                                                  tables/table1_ci.md (bootstrap intervals)
     Table 3   GENTLE variants, one-shot           tables/table3.md
     Table 4   context data expert/medium/mixed    tables/table4.md, tables/table4_ci.md
               of the encoder, one-shot            (bootstrap intervals)
@@ -694,7 +695,55 @@ def table1(cells, runs, counted, ci: bool = False) -> str:
         pos = "top" if protocol == "given_context" else "bottom"
         out += ["", f"## {PROTOCOL_NAMES[protocol].capitalize()} (paper Table 1, {pos})", "",
                 md_table(header, rows)]
+    if not ci:
+        out += ["", table1_order(cells)]
     return "\n".join(out + ["", not_counted(runs, keys), ""])
+
+
+def ranking(means: dict) -> list:
+    """Methods from best to worst by their mean (a tie keeps Table 1's column order)."""
+    return sorted(means, key=lambda a: -means[a])
+
+
+def pairs_in_order(ours: list, paper: list) -> int:
+    """How many of the method pairs `ours` ranks as `paper` does (6 of 6: the same order)."""
+    place = {a: i for i, a in enumerate(paper)}
+    return sum(place[a] < place[b] for i, a in enumerate(ours) for b in ours[i + 1:])
+
+
+def table1_order(cells) -> str:
+    """Table 1's rows as orders of the four methods, beside the paper's: the paper's claims
+    are orders (GENTLE first, CORRO last), and a row of means hides them."""
+    rows = []
+    for env, split in split_rows(FAMILIES):
+        for protocol in PROTOCOLS:
+            metric = f"{protocol}_{split}"
+            paper = {a: paper_value(PAPER_TABLE1[protocol, split], PAPER_TABLE1_COLUMNS, env, a)
+                     for a in METHODS}
+            if any(v is None for v in paper.values()):
+                continue
+            paper_order = ranking({a: v[0] for a, v in paper.items()})
+            name = lambda order: " > ".join(METHOD_NAMES[a] for a in order)  # noqa: E731
+            lacking = [METHOD_NAMES[a] for a in METHODS if not cells.get(V(a).key(env))]
+            if lacking:
+                here = MISSING + (f" ({', '.join(lacking)})" if len(lacking) < len(METHODS)
+                                  else "")
+                pairs = gentle = ""
+            else:
+                order = ranking({a: mean_std([r.final[metric] for r in cells[V(a).key(env)]])[0]
+                                 for a in METHODS})
+                here, pairs = name(order), f"{pairs_in_order(order, paper_order)} / 6"
+                gentle = f"{order.index('gentle') + 1} / {paper_order.index('gentle') + 1}"
+            rows.append([PAPER_NAMES.get(env, env), split.capitalize(),
+                         PROTOCOL_NAMES[protocol], here, name(paper_order), pairs, gentle])
+    return "\n".join([
+        "## The order of the four methods, here and in the paper", "",
+        "Best first, by the means above (the paper's by its means). Pairs: how many of the six "
+        "pairs of methods are in the paper's order (6 / 6: the same order). GENTLE: its place "
+        "here / in the paper. The order says nothing of whether a gap is resolved: "
+        "tables/table1_ci.md has the intervals.", "",
+        md_table(["Environment", "Task set", "Protocol", "here", "paper", "pairs", "GENTLE"],
+                 rows)])
 
 
 def table3(cells, runs, counted) -> str:

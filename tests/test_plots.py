@@ -148,6 +148,28 @@ def test_table1_ci_cells(made):
     assert "stratified bootstrap" in t["table1_ci"]
 
 
+def test_table1_orders_the_methods_beside_the_papers_order(tmp_path, made):
+    # cheetah_vel given-context train, the paper: GENTLE > FOCAL > BOReL > CORRO
+    for algo, v in (("gentle", 10.0), ("focal", 30.0), ("corro", -50.0), ("borel", 20.0)):
+        write_run(tmp_path, resolved("cheetah_vel", algo, seed=0), v, tag="paper")
+    t = plots.make_all(plots.PlotConfig(root=str(tmp_path), envs="cheetah_vel"))["tables"]
+    text = next(p for p in t if p.stem == "table1").read_text()
+    order = text.split("## The order of the four methods")[1]
+    r = row(order, "Cheetah-Vel", "Train", "given-context")
+    assert r[3:] == ["FOCAL > BOReL > GENTLE > CORRO", "GENTLE > FOCAL > BOReL > CORRO",
+                     "4 / 6", "3 / 1"]  # FOCAL and BOReL both wrongly above GENTLE
+    r = row(order, "Cheetah-Vel", "Test", "one-shot")  # the paper: GENTLE > FOCAL > BOReL > CORRO
+    assert r[3:] == ["FOCAL > BOReL > GENTLE > CORRO", "GENTLE > FOCAL > BOReL > CORRO",
+                     "4 / 6", "3 / 1"]
+    _, _, made_tables = made  # point_robot lacks CORRO and BOReL there
+    r = row(made_tables["table1"].split("## The order")[1], "Point-Robot", "Train", "one-shot")
+    assert r[3] == f"{plots.MISSING} (CORRO, BOReL)" and r[5:] == ["", ""]
+    assert row(order, "Walker-Params", "Test", "one-shot")[3] == plots.MISSING  # no run at all
+    assert plots.pairs_in_order(["a", "b", "c"], ["a", "b", "c"]) == 3
+    assert plots.pairs_in_order(["c", "b", "a"], ["a", "b", "c"]) == 0
+    assert "## The order" not in next(p for p in t if p.stem == "table1_ci").read_text()
+
+
 def test_table4_ci_cells(made):
     _, _, t = made
     focal = row(t["table4_ci"], "FOCAL", "Test")   # Ant-Dir medium; one-shot test = value + 3
