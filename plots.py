@@ -711,6 +711,10 @@ def pairs_in_order(ours: list, paper: list) -> int:
     return sum(place[a] < place[b] for i, a in enumerate(ours) for b in ours[i + 1:])
 
 
+def order_text(order: list) -> str:
+    return " > ".join(METHOD_NAMES[a] for a in order)
+
+
 def table1_order(cells) -> str:
     """Table 1's rows as orders of the four methods, beside the paper's: the paper's claims
     are orders (GENTLE first, CORRO last), and a row of means hides them."""
@@ -723,19 +727,18 @@ def table1_order(cells) -> str:
             if any(v is None for v in paper.values()):
                 continue
             paper_order = ranking({a: v[0] for a, v in paper.items()})
-            name = lambda order: " > ".join(METHOD_NAMES[a] for a in order)  # noqa: E731
             lacking = [METHOD_NAMES[a] for a in METHODS if not cells.get(V(a).key(env))]
             if lacking:
                 here = MISSING + (f" ({', '.join(lacking)})" if len(lacking) < len(METHODS)
                                   else "")
                 pairs = gentle = ""
             else:
-                order = ranking({a: mean_std([r.final[metric] for r in cells[V(a).key(env)]])[0]
+                order = ranking({a: np.mean([r.final[metric] for r in cells[V(a).key(env)]])
                                  for a in METHODS})
-                here, pairs = name(order), f"{pairs_in_order(order, paper_order)} / 6"
+                here, pairs = order_text(order), f"{pairs_in_order(order, paper_order)} / 6"
                 gentle = f"{order.index('gentle') + 1} / {paper_order.index('gentle') + 1}"
             rows.append([PAPER_NAMES.get(env, env), split.capitalize(),
-                         PROTOCOL_NAMES[protocol], here, name(paper_order), pairs, gentle])
+                         PROTOCOL_NAMES[protocol], here, order_text(paper_order), pairs, gentle])
     return "\n".join([
         "## The order of the four methods, here and in the paper", "",
         "Best first, by the means above (the paper's by its means). Pairs: how many of the six "
