@@ -378,6 +378,18 @@ def test_cli_smoke_subprocess():
     assert p.returncode == 0 and "obs_dim=2" in p.stdout and p.stdout.count("\n") == 21
 
 
+@pytest.mark.parametrize("script, argv", [("envs.py", ["--env", "point_robot"]),
+                                          ("plots.py", ["--commands", "table1"])])
+def test_cli_listing_into_a_closed_pipe_ends_quietly(script, argv):
+    """`python envs.py ... | head` : the reader is gone before the listing is written."""
+    p = subprocess.Popen([sys.executable, str(ROOT / script), *argv], cwd=ROOT,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    p.stdout.close()
+    err = p.stderr.read()
+    p.wait(timeout=120)
+    assert "Traceback" not in err and "BrokenPipeError" not in err, err
+
+
 def test_cli_json_hopper(capsys):
     code, out, err = _cli(capsys, "--env", "hopper_params", "--json")
     assert code == 0, err
