@@ -811,7 +811,8 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     if argv is None:  # a pipe closed early (`| head`) ends the listing quietly
         import signal
-        signal.signal(signal.SIGPIPE, signal.SIG_DFL)
+        if hasattr(signal, "SIGPIPE"):  # not on Windows
+            signal.signal(signal.SIGPIPE, signal.SIG_DFL)
     try:
         fam = get_family(args.env)
         if args.task is not None:

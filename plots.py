@@ -1233,7 +1233,8 @@ def main(argv=None) -> int:
     if cfg.commands:
         if argv is None:  # a pipe closed early (`| head`) ends the listing quietly
             import signal
-            signal.signal(signal.SIGPIPE, signal.SIG_DFL)
+            if hasattr(signal, "SIGPIPE"):  # not on Windows
+                signal.signal(signal.SIGPIPE, signal.SIG_DFL)
         done = classify(load_runs(Path(cfg.root)), lambda env: budget_steps(env, cfg.budget)) \
             if cfg.missing else None
         try:

@@ -381,7 +381,7 @@ def test_cli_smoke_subprocess():
 @pytest.mark.parametrize("script, argv", [("envs.py", ["--env", "point_robot"]),
                                           ("plots.py", ["--commands", "table1"])])
 def test_cli_listing_into_a_closed_pipe_ends_quietly(script, argv):
-    """`python envs.py ... | head` : the reader is gone before the listing is written."""
+    """As `python envs.py ... | head`, with the reader gone before anything is written."""
     p = subprocess.Popen([sys.executable, str(ROOT / script), *argv], cwd=ROOT,
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     p.stdout.close()
