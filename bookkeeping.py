@@ -130,6 +130,14 @@ def fail(message: str, prog: str | None = None):
     raise SystemExit(2)
 
 
+def quiet_on_closed_pipe():
+    """A listing piped into a reader that stops early (`| head`) ends like any Unix tool, without
+    a BrokenPipeError traceback. Only for a script's own process, never an in-process call."""
+    import signal
+    if hasattr(signal, "SIGPIPE"):  # not on Windows
+        signal.signal(signal.SIGPIPE, signal.SIG_DFL)
+
+
 _BOX = re.compile(r"[\u2500-\u257f]+")
 
 

@@ -809,10 +809,9 @@ def main(argv=None) -> int:
     p.add_argument("--task", type=int, default=None, help="print only this task id")
     p.add_argument("--json", action="store_true", help="machine-readable output")
     args = p.parse_args(argv)
-    if argv is None:  # a pipe closed early (`| head`) ends the listing quietly
-        import signal
-        if hasattr(signal, "SIGPIPE"):  # not on Windows
-            signal.signal(signal.SIGPIPE, signal.SIG_DFL)
+    if argv is None:
+        import bookkeeping as bk  # here, not at the top: the task families need no torch
+        bk.quiet_on_closed_pipe()
     try:
         fam = get_family(args.env)
         if args.task is not None:

@@ -1231,10 +1231,8 @@ def make_all(cfg: PlotConfig) -> dict:
 def main(argv=None) -> int:
     cfg = parse_args(argv)
     if cfg.commands:
-        if argv is None:  # a pipe closed early (`| head`) ends the listing quietly
-            import signal
-            if hasattr(signal, "SIGPIPE"):  # not on Windows
-                signal.signal(signal.SIGPIPE, signal.SIG_DFL)
+        if argv is None:
+            bk.quiet_on_closed_pipe()
         done = classify(load_runs(Path(cfg.root)), lambda env: budget_steps(env, cfg.budget)) \
             if cfg.missing else None
         try:
